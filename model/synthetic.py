@@ -1,0 +1,195 @@
+"""Synthetic training and evaluation data: bodies from the body model, turned into scans.
+
+Shapes: betas of Anny phenotype samples (stored with the body model), mixed pairwise and jittered; the first
+``TRAIN_SHAPES`` samples feed training, the rest the held-out set, so the two never share an identity.
+Poses: an anatomically bounded sampler (per-joint ranges) mixed with key poses (standing, walking, sitting,
+crouching, arms raised, bending), any rotation about +Y.
+Scans: points sampled on the posed surface, with noise, and optionally single-view partiality, clutter and
+cloth-like offsets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from model.body_model import NUM_BODY_POSE, BodyModel, read_smpl_arrays, DEFAULT_BODY_MODEL
+
+TRAIN_SHAPES = 448  # of the 512 phenotype samples; the last 64 are held out
+EVAL_SEED = 12345
+
+# Per-joint (x, y, z) rotation-vector bounds in radians for the 23 body joints, in the model frame
+# (Y up, facing +Z, +X on the body's left). x flexes legs and spine, z abducts, y twists.
+_B = {
+    "hip_l": ((-1.7, 0.5), (-0.5, 0.5), (-0.3, 0.9)), "hip_r": ((-1.7, 0.5), (-0.5, 0.5), (-0.9, 0.3)),
+    "spine1": ((-0.3, 0.6), (-0.4, 0.4), (-0.3, 0.3)),
+    "knee": ((0.0, 2.2), (-0.1, 0.1), (-0.1, 0.1)),
+    "spine2": ((-0.2, 0.4), (-0.3, 0.3), (-0.2, 0.2)),
+    "ankle": ((-0.5, 0.6), (-0.3, 0.3), (-0.3, 0.3)),
+    "spine3": ((-0.2, 0.4), (-0.3, 0.3), (-0.2, 0.2)),
+    "foot": ((-0.3, 0.3), (-0.1, 0.1), (-0.1, 0.1)),
+    "neck": ((-0.4, 0.6), (-0.6, 0.6), (-0.3, 0.3)),
+    "collar_l": ((-0.2, 0.2), (-0.2, 0.2), (-0.1, 0.4)), "collar_r": ((-0.2, 0.2), (-0.2, 0.2), (-0.4, 0.1)),
+    "head": ((-0.3, 0.4), (-0.5, 0.5), (-0.2, 0.2)),
+    "shoulder_l": ((-1.4, 0.8), (-0.8, 0.8), (-0.6, 1.8)), "shoulder_r": ((-1.4, 0.8), (-0.8, 0.8), (-1.8, 0.6)),
+    "elbow": ((-0.2, 0.2), (-0.3, 0.3), (-0.2, 0.2)),  # plus a flexion about the arm's own axis, below
+    "wrist": ((-0.5, 0.5), (-0.4, 0.4), (-0.5, 0.5)),
+    "hand": ((-0.2, 0.2), (-0.2, 0.2), (-0.2, 0.2)),
+}
+_JOINT_BOUNDS = [  # SMPL joints 1..23
+    _B["hip_l"], _B["hip_r"], _B["spine1"], _B["knee"], _B["knee"], _B["spine2"], _B["ankle"], _B["ankle"],
+    _B["spine3"], _B["foot"], _B["foot"], _B["neck"], _B["collar_l"], _B["collar_r"], _B["head"],
+    _B["shoulder_l"], _B["shoulder_r"], _B["elbow"], _B["elbow"], _B["wrist"], _B["wrist"], _B["hand"], _B["hand"],
+]
+POSE_LOW = np.array([[b[0] for b in j] for j in _JOINT_BOUNDS]).reshape(-1)
+POSE_HIGH = np.array([[b[1] for b in j] for j in _JOINT_BOUNDS]).reshape(-1)
+# Elbow flexion axes: the forearm, hanging down and out in the rest pose, swings forward (+Z).
+_ELBOW_AXIS = {17: np.array([-1.0, -1.0, 0.0]) / np.sqrt(2), 18: np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)}
+
+
+def _pose(**joints) -> np.ndarray:
+    """A (69,) body pose from {joint_index (1..23): rotation vector}."""
+    pose = np.zeros((23, 3))
+    for name, vec in joints.items():
+        pose[int(name[1:]) - 1] = vec
+    return pose.reshape(-1)
+
+
+def _elbow(j: int, angle: float) -> np.ndarray:
+    return _ELBOW_AXIS[j - 1] * angle
+
+
+KEY_POSES = {
+    "standing": _pose(),
+    "walking": _pose(j1=[-0.5, 0, 0], j2=[0.35, 0, 0], j4=[0.5, 0, 0], j5=[0.2, 0, 0],
+                     j16=[0.4, 0, 0.2], j17=[-0.4, 0, -0.2], j18=_elbow(18, 0.4), j19=_elbow(19, 0.4)),
+    "sitting": _pose(j1=[-1.5, 0, 0.1], j2=[-1.5, 0, -0.1], j4=[1.5, 0, 0], j5=[1.5, 0, 0],
+                     j18=_elbow(18, 1.0), j19=_elbow(19, 1.0)),
+    "crouching": _pose(j1=[-1.6, 0, 0.3], j2=[-1.6, 0, -0.3], j4=[2.1, 0, 0], j5=[2.1, 0, 0],
+                       j7=[0.5, 0, 0], j8=[0.5, 0, 0], j3=[0.4, 0, 0], j16=[-0.6, 0, 0], j17=[-0.6, 0, 0]),
+    "arms_raised": _pose(j16=[0, 0, 1.7], j17=[0, 0, -1.7], j13=[0, 0, 0.3], j14=[0, 0, -0.3]),
+    "t_pose": _pose(j16=[0, 0, 0.8], j17=[0, 0, -0.8]),
+    "bending": _pose(j1=[-0.6, 0, 0], j2=[-0.6, 0, 0], j3=[0.5, 0, 0], j6=[0.3, 0, 0], j9=[0.2, 0, 0],
+                     j16=[-0.6, 0, 0], j17=[-0.6, 0, 0]),
+}
+
+
+def sample_poses(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 69) body poses: half key poses with jitter, half uniform within the anatomical bounds (shrunk)."""
+    keys = np.stack(list(KEY_POSES.values()))
+    poses = np.empty((n, NUM_BODY_POSE))
+    for i in range(n):
+        uniform = rng.uniform(POSE_LOW, POSE_HIGH)
+        if rng.random() < 0.5:
+            base = keys[rng.integers(len(keys))]
+            pose = base + rng.uniform(0.0, 0.35) * (uniform - base) * rng.uniform(0, 1, NUM_BODY_POSE)
+        else:
+            pose = uniform * rng.uniform(0.3, 0.9)
+        pose = np.clip(pose, POSE_LOW, POSE_HIGH)
+        for j in (18, 19):  # elbow flexion about the forearm's swing axis (outside the per-axis box)
+            pose[(j - 1) * 3:j * 3] += _elbow(j, rng.uniform(0.0, 2.0))
+        poses[i] = pose
+    return poses
+
+
+def sample_betas(n: int, rng: np.random.Generator, split: str = "train") -> np.ndarray:
+    """(n, 10) betas from Anny phenotype samples of one split, mixed pairwise and jittered."""
+    pool = read_smpl_arrays(DEFAULT_BODY_MODEL)["sample_betas"]
+    pool = pool[:TRAIN_SHAPES] if split == "train" else pool[TRAIN_SHAPES:]
+    a, b = pool[rng.integers(len(pool), size=n)], pool[rng.integers(len(pool), size=n)]
+    mix = rng.uniform(0.0, 1.0, size=(n, 1)) if split == "train" else np.zeros((n, 1))
+    return (a + mix * (b - a) + 0.05 * rng.standard_normal(a.shape)).astype(np.float32)
+
+
+def yaw_matrix(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@dataclass
+class SyntheticBody:
+    betas: np.ndarray  # (10,)
+    body_pose: np.ndarray  # (69,)
+    global_orient: np.ndarray  # (3,) the yaw, as a rotation vector about +Y
+    vertices: np.ndarray  # (V, 3) posed mesh, metres
+    faces: np.ndarray  # (F, 3)
+
+
+def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: str = "train") -> list[SyntheticBody]:
+    """Posed bodies standing on their feet, with a random yaw."""
+    betas = sample_betas(n, rng, split)
+    poses = sample_poses(n, rng)
+    yaws = rng.uniform(-np.pi, np.pi, size=n)
+    orient = np.zeros((n, 3))
+    orient[:, 1] = yaws
+    with torch.no_grad():
+        out = body_model(torch.as_tensor(betas), torch.as_tensor(poses, dtype=torch.float32),
+                         torch.as_tensor(orient, dtype=torch.float32))
+    verts = out.vertices.numpy()
+    return [SyntheticBody(betas[i], poses[i].astype(np.float32), orient[i].astype(np.float32), verts[i],
+                          body_model.faces) for i in range(n)]
+
+
+@dataclass
+class ScanOptions:
+    num_points: int = 6000
+    noise: float = 0.003  # metres, Gaussian
+    partial: bool = False  # single-view: keep the points facing a random camera
+    clutter: float = 0.0  # fraction of extra clutter points (floor patch and blobs)
+    cloth: float = 0.0  # metres, amplitude of smooth outward offsets
+
+
+@dataclass
+class SyntheticScan:
+    points: np.ndarray  # (N, 3)
+    vertex_of_point: np.ndarray  # (N,) body vertex nearest to each point, -1 for clutter
+
+
+def make_scan(body: SyntheticBody, opts: ScanOptions, rng: np.random.Generator) -> SyntheticScan:
+    """Points on the body's surface (face-area uniform) with the chosen corruptions."""
+    mesh = trimesh.Trimesh(body.vertices, body.faces, process=False)
+    count = opts.num_points * (3 if opts.partial else 1)
+    pts, face_idx = trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2**31)))
+    normals = mesh.face_normals[face_idx]
+    tri = body.faces[face_idx]
+    nearest = tri[np.arange(len(tri)), np.argmin(
+        np.linalg.norm(body.vertices[tri] - pts[:, None], axis=2), axis=1)]
+    if opts.cloth > 0:
+        # Smooth bumps pushed outwards: a few random Gaussian blobs on the body.
+        centers = pts[rng.integers(len(pts), size=12)]
+        amp = np.exp(-np.linalg.norm(pts[:, None] - centers[None], axis=2) ** 2 / 0.02).sum(1)
+        pts = pts + normals * (opts.cloth * np.clip(amp, 0, 1.5))[:, None]
+    if opts.partial:
+        view = rng.standard_normal(3)
+        view[1] *= 0.3
+        view /= np.linalg.norm(view)
+        keep = normals @ view > 0.1
+        pts, nearest = pts[keep], nearest[keep]
+        sel = rng.permutation(len(pts))[:opts.num_points]
+        pts, nearest = pts[sel], nearest[sel]
+    pts = pts + rng.normal(0.0, opts.noise, pts.shape)
+    if opts.clutter > 0:
+        k = int(opts.clutter * len(pts))
+        lo, hi = body.vertices.min(0), body.vertices.max(0)
+        floor = np.column_stack([rng.uniform(lo[0] - 0.3, hi[0] + 0.3, k // 2), np.full(k // 2, lo[1]),
+                                 rng.uniform(lo[2] - 0.3, hi[2] + 0.3, k // 2)])
+        blob = rng.normal(0, 0.08, (k - k // 2, 3)) + [hi[0] + 0.15, (lo[1] + hi[1]) / 2, 0.0]
+        pts = np.concatenate([pts, floor, blob])
+        nearest = np.concatenate([nearest, -np.ones(k, dtype=nearest.dtype)])
+    order = rng.permutation(len(pts))
+    return SyntheticScan(pts[order].astype(np.float32), nearest[order].astype(np.int64))
+
+
+def random_scan_options(rng: np.random.Generator) -> ScanOptions:
+    """The corruption mix used in training: mostly clean full scans, some partial, cluttered, clothed."""
+    r = rng.random()
+    return ScanOptions(
+        num_points=int(rng.integers(3000, 8000)),
+        noise=float(rng.uniform(0.0, 0.01)),
+        partial=bool(0.6 < r < 0.75),
+        clutter=float(rng.uniform(0.05, 0.2)) if 0.75 < r < 0.87 else 0.0,
+        cloth=float(rng.uniform(0.01, 0.03)) if r > 0.87 else 0.0,
+    )

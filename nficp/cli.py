@@ -1,0 +1,170 @@
+"""The ``nficp`` command line: it stands above model/, worker/ and service/ and composes them.
+
+Heavy imports (torch, the pipeline, the web stack) happen inside each command, so ``nficp --help`` is instant
+and ``nficp serve`` does not load torch into the API process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _register(args) -> int:
+    from model.pipeline import load_engine, register_file
+
+    engine = load_engine(args.checkpoint, device=args.device, body_model=args.body_model)
+    options = {"refinement": args.refinement, "up": args.up, "units": args.units, "kind": args.kind,
+               "nficp_steps": args.nficp_steps}
+    result = register_file(engine, Path(args.scan), Path(args.out), options,
+                           progress=(lambda stage, frac: print(f"[{stage}] {frac:.0%}", file=sys.stderr))
+                           if args.verbose else None)
+    print(json.dumps({"out": str(args.out), "timings_s": result["timings_s"], "metrics": result["metrics"]},
+                     indent=2))
+    return 0
+
+
+def _correspond(args) -> int:
+    from model.pipeline import correspond_files, load_engine
+
+    engine = load_engine(args.checkpoint, device=args.device, body_model=args.body_model)
+    options = {"refinement": args.refinement, "up": args.up, "units": args.units, "kind": args.kind}
+    result = correspond_files(engine, Path(args.a), Path(args.b), Path(args.out), options)
+    print(json.dumps({"out": str(args.out), "timings_s": result["timings_s"]}, indent=2))
+    return 0
+
+
+def _train(args) -> int:
+    from model.train import train
+
+    summary = train(args.out, steps=args.steps, minutes=args.minutes, batch=args.batch, lr=args.lr,
+                    device=args.device, seed=args.seed, export=args.export)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _evaluate(args) -> int:
+    from model.evaluate import evaluate, format_table
+
+    report = evaluate(checkpoint=args.checkpoint, num_scans=args.scans, device=args.device,
+                      kinds=args.kinds.split(","), seed=args.seed)
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    return 0
+
+
+def _build_body_model(args) -> int:
+    import numpy as np
+
+    from model.anny_smpl import build_anny_smpl
+    from model.body_model import DEFAULT_BODY_MODEL
+
+    arrays = build_anny_smpl(num_samples=args.samples, seed=args.seed)
+    out = Path(args.out or DEFAULT_BODY_MODEL)
+    np.savez_compressed(out, **arrays)
+    print(f"wrote {out} (shape space explains {float(arrays['shape_explained_variance']):.5f} of the variance)")
+    return 0
+
+
+def _serve(args) -> int:
+    from nficp.serve import serve_main
+
+    return serve_main(args.host, args.port, workers=args.workers)
+
+
+def _worker(args) -> int:
+    from nficp.serve import worker_main
+
+    return worker_main(concurrency=args.concurrency)
+
+
+def _engine_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--checkpoint", default=None, help="checkpoint file (default: the shipped one)")
+    p.add_argument("--body-model", default=None, help="SMPL-format .pkl/.npz (default: the shipped Anny-built model)")
+    p.add_argument("--up", default="+y", help="the scan's up axis: +y, -y, +z, -z, +x, -x")
+    p.add_argument("--units", default="m", choices=["m", "cm", "mm"])
+    p.add_argument("--kind", default="full", choices=["full", "partial", "cluttered"],
+                   help="full: bidirectional Chamfer; partial: scan-to-model only; cluttered: model-to-scan only")
+    p.add_argument("--refinement", default="chamfer", choices=["none", "chamfer", "detail"])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nficp", description="NF-ICP registration of 3D human scans")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("register", help="register a body model to one scan")
+    p.add_argument("scan")
+    p.add_argument("--out", required=True)
+    p.add_argument("--nficp-steps", type=int, default=None, help="NF-ICP test-time steps (default: checkpoint's)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    _engine_args(p)
+    p.set_defaults(func=_register)
+
+    p = sub.add_parser("correspond", help="dense correspondence between two scans, through the body model")
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--out", required=True)
+    _engine_args(p)
+    p.set_defaults(func=_correspond)
+
+    p = sub.add_parser("train", help="train the LVD16 backbone on synthetic scans (resumable)")
+    p.add_argument("--out", default="runs/train")
+    p.add_argument("--steps", type=int, default=100000)
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget for this run")
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--export", default=None, help="where to write the shippable checkpoint")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("evaluate", help="the ablation table on the held-out synthetic set")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--scans", type=int, default=20)
+    p.add_argument("--kinds", default="clean,noisy,partial,cluttered")
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("build-body-model", help="rebuild the free SMPL-format body model from Anny")
+    p.add_argument("--out", default=None)
+    p.add_argument("--samples", type=int, default=512)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_build_body_model)
+
+    p = sub.add_parser("serve", help="API plus a worker on this machine (embedded broker unless REDIS_URL)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1)
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("worker", help="a Celery worker for the configured broker")
+    p.add_argument("--concurrency", type=int, default=1)
+    p.set_defaults(func=_worker)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the CLI reports every failure as one line, no traceback
+        from model.errors import ScanError
+
+        if isinstance(exc, ScanError):
+            print(f"nficp: error [{exc.code}]: {exc.message}", file=sys.stderr)
+            return 2
+        if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
+            print(f"nficp: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"nficp: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
