@@ -1,0 +1,879 @@
+"""Scan loading, validation and normalisation (numpy + trimesh + stdlib; never torch).
+
+The web API imports this module to validate uploads at submit time, so it must stay light: it imports
+nothing from ``model/`` except :mod:`model.errors`, and nothing that pulls in torch.
+
+Safety rules every loader here follows:
+
+* Parse from ``bytes`` with an explicit file type. No loader is handed a path or a resolver that can
+  open files, so an upload's ``mtllib``/``TextureFile`` references are never followed.
+* Check cheap headers (PLY, OFF, NPY, NPZ members) against the caps *before* parsing, so a header
+  claiming billions of vertices is refused without allocating.
+* Every exception raised while parsing becomes a :class:`~model.errors.ScanError` with a stable code.
+* Keep the file's vertex order exactly: the correspondence outputs are indexed by input vertex.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import trimesh
+from trimesh.exchange import off as _tm_off
+from trimesh.exchange import ply as _tm_ply
+from trimesh.exchange import stl as _tm_stl
+from trimesh.resolvers import Resolver
+
+from model.errors import ScanError
+
+__all__ = [
+    "SUPPORTED_TYPES",
+    "DEFAULT_MAX_BYTES",
+    "DEFAULT_MAX_POINTS",
+    "DEFAULT_MIN_POINTS",
+    "UP_AXES",
+    "UNITS",
+    "Scan",
+    "Normalization",
+    "file_type_from_name",
+    "load_scan_bytes",
+    "load_scan",
+    "sniff_scan_bytes",
+    "parse_up_axis",
+    "parse_units",
+    "normalize",
+    "ply_bytes",
+    "save_ply",
+]
+
+#: File types we accept (lower-case extension without the dot). ``txt`` is read as XYZ text.
+SUPPORTED_TYPES: tuple[str, ...] = ("ply", "obj", "stl", "off", "xyz", "pts", "txt", "npy", "npz")
+
+DEFAULT_MAX_BYTES = 200 * 2**20
+DEFAULT_MAX_POINTS = 2_000_000
+DEFAULT_MIN_POINTS = 100
+
+#: A triangle mesh has about two faces per vertex; four leaves room for odd meshes while still
+#: refusing a header that claims an absurd face count.
+FACES_PER_POINT_CAP = 4
+#: Widest NPY/NPZ point array we read (x, y, z plus attributes such as normals, colours, intensity).
+MAX_ARRAY_COLUMNS = 16
+#: How far into a PLY file we look for ``end_header`` (real headers are a few hundred bytes).
+_PLY_MAX_HEADER = 64 * 1024
+
+_TEXT_TYPES = ("xyz", "pts", "txt")
+
+
+# --------------------------------------------------------------------------------------------------
+# file types
+
+
+def _check_type(file_type: str) -> str:
+    """Normalise an explicit file type (``"PLY"``, ``".ply"`` -> ``"ply"``) or raise 415."""
+    if not isinstance(file_type, str):
+        raise ScanError("unsupported_type", f"file type must be a string, got {type(file_type).__name__}", 415)
+    ft = file_type.strip().lower().lstrip(".")
+    if ft not in SUPPORTED_TYPES:
+        raise ScanError(
+            "unsupported_type",
+            f"unsupported file type {file_type!r}; supported: {', '.join(SUPPORTED_TYPES)}",
+            415,
+        )
+    return ft
+
+
+def file_type_from_name(filename: str | os.PathLike) -> str:
+    """File type from a file name's extension (case-insensitive), e.g. ``"Scan.PLY"`` -> ``"ply"``.
+
+    Raises ``ScanError("unsupported_type", ..., 415)`` when the name has no extension or an unknown one.
+    Upload names may carry Windows paths, so both separators are stripped before looking at the suffix.
+    """
+    name = str(filename).replace("\\", "/").rsplit("/", 1)[-1]
+    if "." not in name.strip(".") or name.endswith("."):
+        raise ScanError(
+            "unsupported_type",
+            f"cannot tell the file type of {name!r}: no extension; supported: {', '.join(SUPPORTED_TYPES)}",
+            415,
+        )
+    return _check_type(name.rsplit(".", 1)[-1])
+
+
+# --------------------------------------------------------------------------------------------------
+# the loaded scan
+
+
+@dataclass(eq=False)
+class Scan:
+    """A loaded scan.
+
+    ``points`` (N, 3) float64 are the file's vertices in the file's order (STL: triangle corners in
+    order, since STL shares no vertices); ``faces`` (F, 3) int64 triangle indices into ``points`` or
+    ``None`` for a point cloud; ``normals`` (N, 3) float64 per-point normals when the file had them.
+    """
+
+    points: np.ndarray
+    faces: np.ndarray | None
+    normals: np.ndarray | None
+    file_type: str
+
+    @property
+    def is_mesh(self) -> bool:
+        """True when the scan has at least one face."""
+        return self.faces is not None and len(self.faces) > 0
+
+    @property
+    def num_points(self) -> int:
+        return int(len(self.points))
+
+    @property
+    def num_faces(self) -> int:
+        return 0 if self.faces is None else int(len(self.faces))
+
+
+@dataclass(frozen=True)
+class _Caps:
+    max_bytes: int
+    max_points: int
+    min_points: int
+
+    @property
+    def max_faces(self) -> int:
+        return FACES_PER_POINT_CAP * self.max_points
+
+
+# --------------------------------------------------------------------------------------------------
+# shared helpers
+
+
+class _RefusingResolver(Resolver):
+    """A trimesh resolver that refuses every lookup: uploads never make us open another file."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # noqa: D401 - trimesh's ABC wants it
+        pass
+
+    def get(self, key: str) -> bytes:
+        raise OSError(f"refusing to resolve referenced asset {key!r} from an uploaded scan")
+
+    def write(self, name: str, data: Any) -> None:
+        raise OSError("refusing to write assets")
+
+    def namespaced(self, namespace: str) -> "_RefusingResolver":
+        return self
+
+    def keys(self) -> list[str]:
+        return []
+
+
+_REFUSE = _RefusingResolver()
+
+
+def _unparsable(file_type: str, why: str) -> ScanError:
+    return ScanError("unparsable", f"cannot parse the {file_type.upper()} file: {why}", 422)
+
+
+def _too_many_points(n: int, cap: int, what: str = "points") -> ScanError:
+    return ScanError("too_many_points", f"the scan has {n} {what}; the limit is {cap}", 413)
+
+
+def _guarded(file_type: str, fn: Callable[[], Any]) -> Any:
+    """Run a parser, converting any exception it raises into a ScanError.
+
+    Third-party parsers raise anything (ValueError, IndexError, KeyError, UnicodeDecodeError, struct
+    errors, NameError...). Callers must only ever see ScanError with a stable code.
+    """
+    try:
+        return fn()
+    except ScanError:
+        raise
+    except MemoryError as exc:  # a hostile file that got past the header checks
+        raise ScanError("too_large", f"the {file_type.upper()} file needs too much memory to parse", 413) from exc
+    except Exception as exc:  # noqa: BLE001 - deliberately total: see docstring
+        why = f"{type(exc).__name__}: {exc}"
+        raise _unparsable(file_type, why[:300]) from exc
+
+
+def _decode_text(data: bytes, file_type: str) -> str:
+    """Bytes -> text for the text formats; NUL bytes mean binary data, not text."""
+    if b"\x00" in data:
+        raise _unparsable(file_type, "binary data where text was expected")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        # some exporters write Latin-1 comments or group names; the numbers are ASCII either way
+        return data.decode("latin-1")
+
+
+def _parse_xyz_rows(rows: list[str]) -> np.ndarray:
+    """(N, 3) float64 from whitespace-separated text rows: the first three numbers of each row.
+
+    numpy's C text parser is ~10x faster than splitting in Python; it raises ValueError on a
+    non-numeric field or a row with fewer than three columns (extra columns are ignored).
+    """
+    return np.loadtxt(rows, usecols=(0, 1, 2), dtype=np.float64, comments=None, ndmin=2).reshape(len(rows), 3)
+
+
+def _is_int_token(tok: str) -> bool:
+    return re.fullmatch(r"[+]?\d+", tok) is not None
+
+
+# --------------------------------------------------------------------------------------------------
+# PLY
+
+
+_PLY_TYPE_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1,
+    "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+    "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+    "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}
+
+
+@dataclass
+class _PlyElement:
+    name: str
+    count: int
+    # (name, size in bytes or None for a list, count size, item size) per property
+    props: list[tuple[str, int | None, int, int]] = field(default_factory=list)
+
+
+def _ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
+    """Parse a PLY header without touching the body: (format, elements, body offset).
+
+    Done by hand so that counts can be checked against the caps before trimesh allocates anything.
+    """
+    if not (data.startswith(b"ply\n") or data.startswith(b"ply\r\n")):
+        raise _unparsable("ply", "missing 'ply' magic line")
+    end = data.find(b"end_header", 0, _PLY_MAX_HEADER)
+    if end < 0:
+        raise _unparsable("ply", "header not terminated by 'end_header' (truncated or not a PLY file)")
+    nl = data.find(b"\n", end)
+    body_start = len(data) if nl < 0 else nl + 1
+    try:
+        header = data[:end].decode("ascii")
+    except UnicodeDecodeError:
+        raise _unparsable("ply", "header is not ASCII") from None
+    fmt = None
+    elements: list[_PlyElement] = []
+    for raw in header.splitlines()[1:]:
+        tok = raw.split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        if tok[0] == "format" and len(tok) >= 2:
+            fmt = tok[1]
+        elif tok[0] == "element" and len(tok) == 3:
+            if not _is_int_token(tok[2]):
+                raise _unparsable("ply", f"bad element count {tok[2]!r}")
+            elements.append(_PlyElement(tok[1], int(tok[2])))
+        elif tok[0] == "property" and elements:
+            if len(tok) == 5 and tok[1] == "list":
+                if tok[2] not in _PLY_TYPE_SIZES or tok[3] not in _PLY_TYPE_SIZES:
+                    raise _unparsable("ply", f"unknown property type in {raw.strip()!r}")
+                elements[-1].props.append((tok[4], None, _PLY_TYPE_SIZES[tok[2]], _PLY_TYPE_SIZES[tok[3]]))
+            elif len(tok) == 3 and tok[1] in _PLY_TYPE_SIZES:
+                elements[-1].props.append((tok[2], _PLY_TYPE_SIZES[tok[1]], 0, 0))
+            else:
+                raise _unparsable("ply", f"bad property line {raw.strip()!r}")
+        else:
+            raise _unparsable("ply", f"unexpected header line {raw.strip()!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise _unparsable("ply", f"unknown format {fmt!r}")
+    return fmt, elements, body_start
+
+
+def _check_ply_header(data: bytes, caps: _Caps) -> tuple[int, int]:
+    """Validate a PLY header against the caps and the body size: (declared vertices, declared faces)."""
+    fmt, elements, body_start = _ply_header(data)
+    by_name = {e.name: e for e in elements}
+    vertex = by_name.get("vertex")
+    if vertex is None:
+        raise _unparsable("ply", "no 'vertex' element")
+    names = {p[0] for p in vertex.props}
+    if not {"x", "y", "z"} <= names:
+        raise _unparsable("ply", "vertex element lacks x, y, z properties")
+    n_faces = by_name["face"].count if "face" in by_name else 0
+    if vertex.count > caps.max_points:
+        raise _too_many_points(vertex.count, caps.max_points, "vertices (declared in the PLY header)")
+    if n_faces > caps.max_faces:
+        raise _too_many_points(n_faces, caps.max_faces, "faces (declared in the PLY header)")
+    body = len(data) - body_start
+    if fmt == "ascii":
+        # one line per element at least: catches a truncated ASCII body, which trimesh would
+        # otherwise load silently short
+        lines = data.count(b"\n", body_start) + (0 if data.endswith(b"\n") else 1)
+        need = sum(e.count for e in elements)
+        if lines < need:
+            raise _unparsable("ply", f"truncated: header declares {need} rows, body has {lines} lines")
+    else:
+        # smallest possible body: fixed properties plus, for lists, the count and (for faces) 3 items
+        need = 0
+        for e in elements:
+            row = 0
+            for _, size, csize, isize in e.props:
+                row += size if size is not None else csize + (3 * isize if e.name == "face" else 0)
+            need += e.count * row
+        if body < need:
+            raise _unparsable("ply", f"truncated: header needs at least {need} body bytes, file has {body}")
+    return vertex.count, n_faces
+
+
+def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    n_vertices, _ = _check_ply_header(data, caps)
+    if n_vertices == 0:
+        raise ScanError("empty", "the PLY file holds no vertices", 422)
+    # fix_texture=False: re-indexing vertices by UV would break the file's vertex order;
+    # skip_materials + a refusing resolver: a TextureFile comment must never open a file.
+    kw = _guarded(
+        "ply",
+        lambda: _tm_ply.load_ply(io.BytesIO(data), resolver=_REFUSE, fix_texture=False, skip_materials=True),
+    )
+    if "vertices" not in kw:
+        raise _unparsable("ply", "no vertex data")
+    pts = np.asarray(kw["vertices"], dtype=np.float64)
+    if len(pts) != n_vertices:
+        raise _unparsable("ply", f"header declares {n_vertices} vertices, body holds {len(pts)}")
+    faces = kw.get("faces")
+    normals = kw.get("vertex_normals")
+    return pts, faces, normals
+
+
+# --------------------------------------------------------------------------------------------------
+# OBJ
+
+# Every OBJ statement we know and ignore (free-form geometry, grouping, display attributes).
+_OBJ_IGNORED = frozenset(
+    "vt vn vp mtllib usemtl o g s l p cstype deg bmat step curv curv2 surf parm trim hole scrv sp end "
+    "con mg bevel c_interp d_interp lod usemap maplib shadow_obj trace_obj ctech stech call csh".split()
+)
+
+
+def _load_obj(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
+    """Minimal, strict OBJ reader: ``v`` lines in order, ``f`` lines fan-triangulated.
+
+    Not trimesh's OBJ loader: with texture or normal indices it duplicates vertices (``unmerge_faces``),
+    which would break the one-entry-per-input-vertex contract, and it looks up ``mtllib`` files.
+    Here only positions matter, ``mtllib`` is ignored, and a file with no vertex statements is refused.
+    """
+    text = _decode_text(data, "obj").replace("\\\r\n", " ").replace("\\\n", " ")
+    v_rows: list[str] = []
+    faces: list[tuple[int, int, int]] = []
+    unknown = 0
+    content = 0
+    for lineno, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line or line[0] == "#":
+            continue
+        content += 1
+        parts = line.split(None, 1)
+        key, rest = parts[0], (parts[1] if len(parts) > 1 else "")
+        if key == "v":
+            v_rows.append(rest)
+            if len(v_rows) > caps.max_points:
+                raise _too_many_points(len(v_rows), caps.max_points, "vertices (or more)")
+        elif key == "f":
+            idx = []
+            for tok in rest.split():
+                head = tok.split("/", 1)[0]
+                try:
+                    i = int(head)
+                except ValueError:
+                    raise _unparsable("obj", f"line {lineno}: bad face index {tok!r}") from None
+                # OBJ is 1-based; negative indices count back from the vertices read so far
+                j = i - 1 if i > 0 else len(v_rows) + i
+                if i == 0 or not 0 <= j < len(v_rows):
+                    raise _unparsable("obj", f"line {lineno}: face index {i} out of range")
+                idx.append(j)
+            if len(idx) < 3:
+                raise _unparsable("obj", f"line {lineno}: a face needs at least 3 vertices")
+            faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
+            if len(faces) > caps.max_faces:
+                raise _too_many_points(len(faces), caps.max_faces, "faces (or more)")
+        elif key in _OBJ_IGNORED:
+            continue
+        else:
+            unknown += 1
+    if not v_rows:
+        if content == 0:
+            raise ScanError("empty", "the OBJ file holds no vertices", 422)
+        raise _unparsable("obj", "no vertex ('v') statements: not an OBJ file")
+    if unknown > content // 2:
+        # mostly unknown statements: this is some other text that happens to have a 'v ' line
+        raise _unparsable("obj", f"{unknown} of {content} statements are not OBJ")
+
+    # x y z [w] or x y z r g b: the first three numbers are the position
+    pts = _guarded("obj", lambda: _parse_xyz_rows(v_rows))
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3) if faces else None
+    return pts, f, None
+
+
+# --------------------------------------------------------------------------------------------------
+# STL, OFF
+
+
+def _load_stl(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
+    kw = _guarded("stl", lambda: _tm_stl.load_stl(io.BytesIO(data)))
+    if "vertices" not in kw or len(kw["vertices"]) == 0:
+        # trimesh returns an empty geometry for anything it cannot read as ASCII STL: only a real
+        # facet-less STL is "empty", anything else is not STL at all
+        is_binary_empty = len(data) == 84 and int(np.frombuffer(data[80:84], "<u4")[0]) == 0
+        is_ascii_empty = data.lstrip().lower().startswith(b"solid") and b"endsolid" in data.lower()
+        if is_binary_empty or is_ascii_empty:
+            raise ScanError("empty", "the STL file holds no facets", 422)
+        raise _unparsable("stl", "neither binary STL (length mismatch) nor ASCII STL")
+    pts = np.asarray(kw["vertices"], dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(kw["faces"], dtype=np.int64).reshape(-1, 3)
+    return pts, faces, None
+
+
+_OFF_HEAD = re.compile(r"\A\s*(?:ST)?C?N?4?n?OFF[ \t]*\r?\n?\s*(\d+)\s+(\d+)", re.IGNORECASE)
+
+
+def _load_off(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
+    text = _decode_text(data, "off")
+    stripped = "\n".join(line.split("#", 1)[0] for line in text[:4096].splitlines())
+    m = _OFF_HEAD.match(stripped)
+    if m is None:
+        raise _unparsable("off", "missing 'OFF' header with vertex and face counts")
+    nv, nf = int(m.group(1)), int(m.group(2))
+    if nv > caps.max_points:
+        raise _too_many_points(nv, caps.max_points, "vertices (declared in the OFF header)")
+    if nf > caps.max_faces:
+        raise _too_many_points(nf, caps.max_faces, "faces (declared in the OFF header)")
+    if nv == 0:
+        raise ScanError("empty", "the OFF file holds no vertices", 422)
+    kw = _guarded("off", lambda: _tm_off.load_off(io.BytesIO(data)))
+    pts = np.asarray(kw["vertices"], dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(kw.get("faces", []), dtype=np.int64)
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
+        raise _unparsable("off", "faces are not triangles or quads")
+    return pts, (faces.reshape(-1, 3) if faces.size else None), None
+
+
+# --------------------------------------------------------------------------------------------------
+# XYZ / PTS / TXT
+
+
+def _load_text(data: bytes, file_type: str, caps: _Caps) -> tuple[np.ndarray, None, None]:
+    """Whitespace- (or comma-) separated rows, first three columns x y z; ``#``/``//`` comments.
+
+    An optional first line holding a single integer is a point count (PTS convention); when present,
+    the number of rows must match it, which catches truncated files.
+    """
+    text = _decode_text(data, file_type)
+    rows = []
+    for raw in text.splitlines():
+        line = raw.strip()
+        if line and not line.startswith(("#", "//")):
+            rows.append(line.replace(",", " "))
+    if not rows:
+        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
+    declared = None
+    first = rows[0].split()
+    if len(first) == 1 and _is_int_token(first[0]):
+        declared = int(first[0])
+        rows = rows[1:]
+        if declared > caps.max_points:
+            raise _too_many_points(declared, caps.max_points, "points (declared in the header)")
+    if len(rows) > caps.max_points:
+        raise _too_many_points(len(rows), caps.max_points)
+    if not rows:
+        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
+    if declared is not None and declared != len(rows):
+        raise _unparsable(file_type, f"header declares {declared} points, file has {len(rows)} rows")
+
+    return _guarded(file_type, lambda: _parse_xyz_rows(rows)), None, None
+
+
+# --------------------------------------------------------------------------------------------------
+# NPY / NPZ
+
+
+def _read_npy(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str, *, faces: bool = False) -> np.ndarray:
+    """Read one .npy stream after checking its header: numeric dtype, 2-D, row count within caps.
+
+    ``size`` is the stream's byte length when known, so a truncated array is refused before reading.
+    """
+    start = fp.tell()
+
+    def header() -> tuple[tuple[int, ...], np.dtype, int]:
+        version = np.lib.format.read_magic(fp)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+        offset = fp.tell() - start
+        fp.seek(start)  # read_array reads the magic and header again
+        return shape, dtype, offset
+
+    shape, dtype, offset = _guarded(file_type, header)
+    if dtype.hasobject or dtype.names is not None or dtype.kind not in ("f", "i", "u"):
+        # object arrays would need pickle, which is never allowed for uploads
+        raise _unparsable(file_type, f"{what}: dtype {dtype} is not a plain numeric array")
+    if len(shape) != 2:
+        raise _unparsable(file_type, f"{what}: expected a 2-D array, got shape {shape}")
+    n, cols = shape
+    if faces:
+        if cols != 3:
+            raise _unparsable(file_type, f"{what}: expected (F, 3) triangles, got shape {shape}")
+        if dtype.kind == "f":
+            raise _unparsable(file_type, f"{what}: face indices must be integers, got {dtype}")
+        if n > caps.max_faces:
+            raise _too_many_points(n, caps.max_faces, "faces")
+    else:
+        if cols < 3:
+            raise _unparsable(file_type, f"{what}: expected (N, 3) or (N, >=3), got shape {shape}")
+        if cols > MAX_ARRAY_COLUMNS:
+            raise _unparsable(file_type, f"{what}: {cols} columns; at most {MAX_ARRAY_COLUMNS} are read")
+        if n > caps.max_points:
+            raise _too_many_points(n, caps.max_points)
+    nbytes = n * cols * dtype.itemsize
+    if size is not None and size - offset < nbytes:
+        raise _unparsable(file_type, f"{what}: truncated ({size - offset} of {nbytes} data bytes)")
+    return _guarded(file_type, lambda: np.lib.format.read_array(fp, allow_pickle=False))
+
+
+def _load_npy(data: bytes, caps: _Caps) -> tuple[np.ndarray, None, None]:
+    arr = _read_npy(io.BytesIO(data), len(data), "array", caps, "npy")
+    return np.asarray(arr[:, :3], dtype=np.float64), None, None
+
+
+def _load_npz(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """NPZ with ``points`` (or ``vertices``), optional ``faces`` and ``normals``.
+
+    Read through ``zipfile`` rather than ``np.load`` so each member's header is checked before its
+    (possibly compressed) data is inflated: a zip bomb is refused by its declared shape.
+    """
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        names = set(zf.namelist())
+    except Exception as exc:  # noqa: BLE001 - BadZipFile, struct errors, ...
+        raise _unparsable("npz", f"not a zip archive ({type(exc).__name__})") from exc
+    with zf:
+        key = next((k for k in ("points", "vertices") if f"{k}.npy" in names), None)
+        if key is None:
+            found = ", ".join(sorted(n.removesuffix(".npy") for n in names)) or "none"
+            raise _unparsable("npz", f"no 'points' or 'vertices' array (found: {found})")
+
+        def member(name: str, faces: bool = False) -> np.ndarray:
+            info = zf.getinfo(f"{name}.npy")
+            with _guarded("npz", lambda: zf.open(info)) as fp:
+                return _read_npy(fp, info.file_size, name, caps, "npz", faces=faces)
+
+        pts = np.asarray(member(key)[:, :3], dtype=np.float64)
+        faces = member("faces", faces=True).astype(np.int64) if "faces.npy" in names else None
+        normals = None
+        if "normals.npy" in names:
+            normals = np.asarray(member("normals")[:, :3], dtype=np.float64)
+    if faces is not None and len(faces) == 0:
+        faces = None
+    return pts, faces, normals
+
+
+# --------------------------------------------------------------------------------------------------
+# validation common to every format
+
+
+def _enough_distinct(points: np.ndarray, k: int) -> bool:
+    """Whether ``points`` (N, 3) holds at least ``k`` distinct rows.
+
+    Try a prefix first: if it already has k distinct rows we avoid sorting millions of points.
+    """
+    if len(points) < k:
+        return False
+    head = points[: 4 * k]
+    if len(np.unique(head, axis=0)) >= k:
+        return True
+    return len(np.unique(points, axis=0)) >= k
+
+
+def _validate(
+    file_type: str,
+    pts: np.ndarray,
+    faces: np.ndarray | None,
+    normals: np.ndarray | None,
+    caps: _Caps,
+) -> Scan:
+    pts = np.asarray(pts)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise _unparsable(file_type, f"vertices have shape {pts.shape}, expected (N, 3)")
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    n = len(pts)
+    if n == 0:
+        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
+    if n > caps.max_points:
+        raise _too_many_points(n, caps.max_points)
+    if not np.isfinite(pts).all():
+        bad = int((~np.isfinite(pts)).any(axis=1).sum())
+        raise ScanError("non_finite", f"{bad} of {n} points have NaN or infinite coordinates", 422)
+    if not _enough_distinct(pts, caps.min_points):
+        raise ScanError(
+            "too_few_points", f"the scan has fewer than {caps.min_points} distinct points ({n} in all)", 422
+        )
+    if faces is not None:
+        faces = np.asarray(faces)
+        if faces.size == 0:
+            faces = None
+        else:
+            if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in ("i", "u"):
+                raise _unparsable(file_type, f"faces have shape {faces.shape} / dtype {faces.dtype}")
+            if len(faces) > caps.max_faces:
+                raise _too_many_points(len(faces), caps.max_faces, "faces")
+            if faces.min() < 0 or faces.max() >= n:
+                raise _unparsable(file_type, f"faces reference vertices outside 0..{n - 1}")
+            faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        # normals are a convenience, never a reason to refuse a scan: drop unusable ones
+        if normals.shape != pts.shape or not np.isfinite(normals).all():
+            normals = None
+    return Scan(points=pts, faces=faces, normals=normals, file_type=file_type)
+
+
+_LOADERS: dict[str, Callable[[bytes, _Caps], tuple]] = {
+    "ply": _load_ply,
+    "obj": _load_obj,
+    "stl": _load_stl,
+    "off": _load_off,
+    "npy": _load_npy,
+    "npz": _load_npz,
+}
+
+
+def load_scan_bytes(
+    data: bytes,
+    file_type: str,
+    *,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    max_points: int = DEFAULT_MAX_POINTS,
+    min_points: int = DEFAULT_MIN_POINTS,
+) -> Scan:
+    """Parse and validate a scan held in memory.
+
+    ``file_type`` is one of :data:`SUPPORTED_TYPES` (it is never guessed from content). Returns a
+    :class:`Scan` whose ``points`` (N, 3) keep the file's vertex order. Raises only
+    :class:`~model.errors.ScanError`: ``unsupported_type`` (415), ``too_large`` (413),
+    ``too_many_points`` (413), ``empty``, ``unparsable``, ``non_finite``, ``too_few_points`` (422).
+    """
+    ft = _check_type(file_type)
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ScanError("unparsable", f"scan data must be bytes, got {type(data).__name__}", 422)
+    data = bytes(data)
+    caps = _Caps(int(max_bytes), int(max_points), int(min_points))
+    if len(data) > caps.max_bytes:
+        raise ScanError("too_large", f"the upload is {len(data)} bytes; the limit is {caps.max_bytes}", 413)
+    if not data.strip():
+        raise ScanError("empty", "the upload is empty", 422)
+    if ft in _TEXT_TYPES:
+        pts, faces, normals = _load_text(data, ft, caps)
+    else:
+        pts, faces, normals = _LOADERS[ft](data, caps)
+    return _guarded(ft, lambda: _validate(ft, pts, faces, normals, caps))
+
+
+def load_scan(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> Scan:
+    """Load a scan file: the type comes from ``file_type`` or else the file's suffix.
+
+    The file is read into memory and parsed by :func:`load_scan_bytes` (same caps, same errors), so a
+    local file is treated exactly like an upload: references inside it are never followed. A file larger
+    than ``max_bytes`` is refused from its size, before reading. A missing or unreadable path raises the
+    usual ``OSError``: that is the caller's mistake, not the scan's.
+    """
+    p = Path(path)
+    ft = _check_type(file_type) if file_type is not None else file_type_from_name(p.name)
+    max_bytes = int(caps.get("max_bytes", DEFAULT_MAX_BYTES))
+    size = p.stat().st_size
+    if size > max_bytes:
+        raise ScanError("too_large", f"the file is {size} bytes; the limit is {max_bytes}", 413)
+    return load_scan_bytes(p.read_bytes(), ft, **caps)
+
+
+def sniff_scan_bytes(data: bytes, file_type: str, **caps: int) -> dict:
+    """Validate an upload and summarise it for the API at submit time.
+
+    Returns ``{"file_type", "num_points", "num_faces", "bbox_min", "bbox_max"}`` (bbox as lists of 3
+    floats). Raises the same :class:`~model.errors.ScanError` as :func:`load_scan_bytes`, which it calls:
+    a full parse is the only way to know the upload will load in the worker.
+    """
+    scan = load_scan_bytes(data, file_type, **caps)
+    return {
+        "file_type": scan.file_type,
+        "num_points": scan.num_points,
+        "num_faces": scan.num_faces,
+        "bbox_min": [float(x) for x in scan.points.min(axis=0)],
+        "bbox_max": [float(x) for x in scan.points.max(axis=0)],
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# normalisation
+
+#: Rotations taking each accepted up axis onto +Y, all proper (det +1). The other two axes follow
+#: from a single 90/180 degree turn so that, e.g., +Z-up scans keep +X as +X.
+UP_AXES: dict[str, np.ndarray] = {
+    "+y": np.eye(3),
+    "-y": np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]]),  # 180 deg about X
+    "+z": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # -90 deg about X
+    "-z": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # +90 deg about X
+    "+x": np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]),  # +90 deg about Z
+    "-x": np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]]),  # -90 deg about Z
+}
+
+#: Metres per unit.
+UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def _canonical_up(s: Any) -> str:
+    if not isinstance(s, str):
+        raise ScanError("bad_option", f"up axis must be a string such as '+y', got {s!r}", 422)
+    key = s.strip().lower()
+    if len(key) == 1:
+        key = "+" + key  # "y" means "+y"
+    if key not in UP_AXES:
+        raise ScanError("bad_option", f"unknown up axis {s!r}; use one of {', '.join(UP_AXES)}", 422)
+    return key
+
+
+def parse_up_axis(s: str) -> np.ndarray:
+    """(3, 3) proper rotation R with ``R @ up == (0, 1, 0)`` for ``s`` in ``+y -y +z -z +x -x``.
+
+    Case-insensitive; a bare axis (``"z"``) means ``"+z"``. Anything else: ``ScanError("bad_option")``.
+    """
+    return UP_AXES[_canonical_up(s)].copy()
+
+
+def parse_units(s: str) -> float:
+    """Metres per unit for ``"m"``, ``"cm"`` or ``"mm"``; anything else: ``ScanError("bad_option")``."""
+    key = s.strip().lower() if isinstance(s, str) else None
+    if key not in UNITS:
+        raise ScanError("bad_option", f"unknown units {s!r}; use one of {', '.join(UNITS)}", 422)
+    return UNITS[key]
+
+
+@dataclass(frozen=True, eq=False)
+class Normalization:
+    """The map from a scan's own frame and units to the network's unit box, and back.
+
+    ``apply(x) = (((x @ rotation.T) * unit_scale) - center) * scale`` where ``rotation`` takes the
+    scan's up axis onto +Y, ``unit_scale`` is metres per input unit, ``center`` (3,) is the bbox centre
+    in metres (after rotation) and ``scale`` is 1 / (largest bbox side in metres).
+    """
+
+    up: str
+    units: str
+    rotation: np.ndarray  # (3, 3)
+    unit_scale: float
+    center: np.ndarray  # (3,)
+    scale: float
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) input frame and units -> (N, 3) normalised (Y up, centred, largest side 1)."""
+        return (self.to_metres_frame(points) - self.center) * self.scale
+
+    def invert(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) normalised -> (N, 3) in the input's own frame and units (exact inverse of apply)."""
+        metres = self.normalized_to_metres(points)
+        # rotation is orthonormal, so its inverse is its transpose: (R^T p^T)^T = p @ R
+        return (metres / self.unit_scale) @ self.rotation
+
+    def to_metres_frame(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) input -> (N, 3) metres, Y up, not centred or scaled (what a metric body model wants)."""
+        p = np.asarray(points, dtype=np.float64)
+        return (p @ self.rotation.T) * self.unit_scale
+
+    def normalized_to_metres(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) normalised -> (N, 3) metres in the Y-up frame (undo centring and scaling only)."""
+        return np.asarray(points, dtype=np.float64) / self.scale + self.center
+
+    def to_dict(self) -> dict:
+        """JSON-ready record (lists and floats) of this transform."""
+        return {
+            "up": self.up,
+            "units": self.units,
+            "rotation": self.rotation.tolist(),
+            "unit_scale": float(self.unit_scale),
+            "center": [float(c) for c in self.center],
+            "scale": float(self.scale),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalization":
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            up=str(d["up"]),
+            units=str(d["units"]),
+            rotation=np.asarray(d["rotation"], dtype=np.float64).reshape(3, 3),
+            unit_scale=float(d["unit_scale"]),
+            center=np.asarray(d["center"], dtype=np.float64).reshape(3),
+            scale=float(d["scale"]),
+        )
+
+
+def normalize(points: np.ndarray, up: str = "+y", units: str = "m") -> tuple[np.ndarray, Normalization]:
+    """Normalise (N, 3) points: up axis onto +Y, units to metres, bbox centred, largest side 1.
+
+    Returns the (N, 3) normalised points and the :class:`Normalization` that produced them (its
+    ``invert`` maps results back to the input's frame and units). Raises ``bad_option`` for an unknown
+    ``up``/``units``, ``empty``/``non_finite``/``too_few_points`` for points that cannot be normalised.
+    """
+    key = _canonical_up(up)
+    rot = UP_AXES[key].copy()
+    unit_key = units.strip().lower() if isinstance(units, str) else units
+    unit_scale = parse_units(units)
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ScanError("unparsable", f"points must have shape (N, 3), got {p.shape}", 422)
+    if len(p) == 0:
+        raise ScanError("empty", "no points to normalise", 422)
+    if not np.isfinite(p).all():
+        raise ScanError("non_finite", "points have NaN or infinite coordinates", 422)
+    metres = (p @ rot.T) * unit_scale
+    lo, hi = metres.min(axis=0), metres.max(axis=0)
+    extent = float((hi - lo).max())
+    if not extent > 0:
+        raise ScanError("too_few_points", "all points coincide: the scan has no extent", 422)
+    norm = Normalization(up=key, units=unit_key, rotation=rot, unit_scale=unit_scale,
+                         center=(lo + hi) / 2.0, scale=1.0 / extent)
+    return (metres - norm.center) * norm.scale, norm
+
+
+# --------------------------------------------------------------------------------------------------
+# writing
+
+
+def ply_bytes(vertices: np.ndarray, faces: np.ndarray | None = None) -> bytes:
+    """Binary PLY of (N, 3) vertices and optional (F, 3) faces, vertex order kept (``process=False``).
+
+    trimesh writes vertices as float32, which is ample for body meshes (sub-micron at metre scale).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if faces is None or len(faces) == 0:
+        geom: Any = trimesh.PointCloud(v)
+    else:
+        geom = trimesh.Trimesh(vertices=v, faces=np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
+    return geom.export(file_type="ply", encoding="binary")
+
+
+def save_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray | None = None) -> None:
+    """Write :func:`ply_bytes` to ``path`` atomically (a reader never sees a half-written file)."""
+    p = Path(path)
+    blob = ply_bytes(vertices, faces)
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

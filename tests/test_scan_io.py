@@ -1,0 +1,619 @@
+"""Tests for model/scan_io.py: round-trips with vertex order kept, hostile inputs, normalisation."""
+
+from __future__ import annotations
+
+import builtins
+import io
+import json
+import os
+import pickle
+import subprocess
+import sys
+import tracemalloc
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from model import scan_io
+from model.errors import ScanError
+from model.scan_io import (
+    SUPPORTED_TYPES,
+    Normalization,
+    file_type_from_name,
+    load_scan,
+    load_scan_bytes,
+    normalize,
+    parse_units,
+    parse_up_axis,
+    ply_bytes,
+    save_ply,
+    sniff_scan_bytes,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+RNG_SEED = 1234
+
+
+# --------------------------------------------------------------------------------------------------
+# fixtures: a small mesh with its vertices shuffled, so "order kept" is a real check
+
+
+@pytest.fixture(scope="module")
+def mesh() -> tuple[np.ndarray, np.ndarray]:
+    """(162, 3) vertices in a shuffled order and (320, 3) faces re-indexed to match."""
+    m = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(RNG_SEED)
+    perm = rng.permutation(len(m.vertices))
+    inv = np.argsort(perm)
+    verts = np.asarray(m.vertices)[perm] * np.array([0.3, 0.9, 0.2])  # not a sphere: a body-ish blob
+    faces = inv[np.asarray(m.faces)]
+    return verts, faces.astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def cloud() -> np.ndarray:
+    """(300, 3) random points, no structure: any reordering by a loader would show."""
+    return np.random.default_rng(RNG_SEED + 1).uniform(-1.0, 1.0, size=(300, 3))
+
+
+def _err(data: bytes, file_type: str, **caps) -> ScanError:
+    with pytest.raises(ScanError) as ei:
+        load_scan_bytes(data, file_type, **caps)
+    assert ei.value.message  # every refusal says what is wrong
+    return ei.value
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def _obj_text(verts: np.ndarray, faces: np.ndarray | None) -> bytes:
+    """OBJ of the kind trimesh's loader reorders or duplicates vertices for.
+
+    Two material groups (trimesh then builds one mesh per material, each with every vertex), and
+    per-corner texture indices unrelated to the vertex indices (a texture atlas with seams).
+    """
+    lines = ["# test", "mtllib does_not_exist.mtl", "o body"]
+    lines += [f"v {_fmt(a)} {_fmt(b)} {_fmt(c)}" for a, b, c in verts]
+    if faces is not None:
+        lines += [f"vt {k / (3 * len(faces))} 0.5" for k in range(3 * len(faces))]
+        lines += ["vn 0 1 0"]
+        half = len(faces) // 2
+        for name, chunk, start in (("skin", faces[:half], 0), ("cloth", faces[half:], half)):
+            lines += [f"g {name}", f"usemtl {name}", "s 1"]
+            lines += [
+                "f " + " ".join(f"{i + 1}/{3 * (start + j) + c + 1}/1" for c, i in enumerate(f))
+                for j, f in enumerate(chunk)
+            ]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _off_text(verts: np.ndarray, faces: np.ndarray) -> bytes:
+    lines = ["OFF", "# a comment", f"{len(verts)} {len(faces)} 0"]
+    lines += [" ".join(_fmt(x) for x in v) for v in verts]
+    lines += ["3 " + " ".join(str(i) for i in f) for f in faces]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _npy(arr: np.ndarray, allow_pickle: bool = False) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=allow_pickle)
+    return buf.getvalue()
+
+
+def _npz(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def _npy_header_only(shape: tuple[int, ...]) -> bytes:
+    """An .npy header declaring ``shape`` float64, without the data."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def _ply_double_with_normals(verts: np.ndarray, normals: np.ndarray) -> bytes:
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment TextureFile /etc/hostname\n"
+        f"element vertex {len(verts)}\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        "property double nx\nproperty double ny\nproperty double nz\nend_header\n"
+    ).encode()
+    return header + np.hstack([verts, normals]).astype("<f8").tobytes()
+
+
+# --------------------------------------------------------------------------------------------------
+# import hygiene
+
+
+def test_module_does_not_import_torch_or_other_model_modules() -> None:
+    code = (
+        "import sys, model.scan_io; "
+        "assert 'torch' not in sys.modules, 'torch imported'; "
+        "print(sorted(m for m in sys.modules if m == 'model' or m.startswith('model.')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['model', 'model.errors', 'model.scan_io']"
+
+
+# --------------------------------------------------------------------------------------------------
+# file types
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [("scan.ply", "ply"), ("SCAN.PLY", "ply"), ("a.b.obj", "obj"), ("C:\\scans\\body.Stl", "stl"),
+     ("/tmp/x.off", "off"), ("p.xyz", "xyz"), ("p.pts", "pts"), ("p.txt", "txt"), ("a.npy", "npy"),
+     ("a.npz", "npz"), (Path("dir/a.ply"), "ply")],
+)
+def test_file_type_from_name(name, expected) -> None:
+    assert file_type_from_name(name) == expected
+    assert expected in SUPPORTED_TYPES
+
+
+@pytest.mark.parametrize("name", ["scan", "scan.", "scan.fbx", "scan.ply.gz", "", "dir.ply/scan"])
+def test_file_type_from_name_refuses_unknown(name) -> None:
+    with pytest.raises(ScanError) as ei:
+        file_type_from_name(name)
+    assert (ei.value.code, ei.value.status) == ("unsupported_type", 415)
+
+
+def test_unknown_explicit_type_and_suffix(tmp_path: Path, cloud: np.ndarray) -> None:
+    e = _err(b"1 2 3\n", "fbx")
+    assert (e.code, e.status) == ("unsupported_type", 415)
+    p = tmp_path / "scan.dae"
+    p.write_bytes(b"<xml/>")
+    with pytest.raises(ScanError) as ei:
+        load_scan(p)
+    assert (ei.value.code, ei.value.status) == ("unsupported_type", 415)
+    # an explicit type overrides the suffix
+    q = tmp_path / "scan.bin"
+    q.write_bytes(_npy(cloud))
+    np.testing.assert_array_equal(load_scan(q, file_type="NPY").points, cloud)
+
+
+# --------------------------------------------------------------------------------------------------
+# round-trips: every format, vertex order kept, values within 1e-6
+
+
+def _stl_expected(verts, faces):
+    return verts[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
+
+
+def _cases(verts: np.ndarray, faces: np.ndarray, cloud: np.ndarray):
+    """(label, bytes, type, expected points, expected faces or None)."""
+    sv, sf = _stl_expected(verts, faces)
+    ascii_ply = trimesh.Trimesh(verts, faces, process=False).export(file_type="ply", encoding="ascii")
+    txt_lines = "# x, y, z, intensity\n" + "".join(f"{_fmt(a)}, {_fmt(b)}, {_fmt(c)}, 7\n" for a, b, c in cloud)
+    pts_lines = f"{len(cloud)}\n" + "".join(f"{_fmt(a)} {_fmt(b)} {_fmt(c)} 0.5 255 0 0\n" for a, b, c in cloud)
+    return [
+        ("ply-binary-mesh", ply_bytes(verts, faces), "ply", verts, faces),
+        ("ply-binary-cloud", ply_bytes(cloud), "ply", cloud, None),
+        ("ply-ascii-mesh", ascii_ply, "ply", verts, faces),
+        ("obj-mesh", _obj_text(verts, faces), "obj", verts, faces),
+        ("obj-cloud", _obj_text(cloud, None), "obj", cloud, None),
+        ("stl-binary", trimesh.Trimesh(verts, faces, process=False).export(file_type="stl"), "stl", sv, sf),
+        ("stl-ascii", trimesh.Trimesh(verts, faces, process=False).export(file_type="stl_ascii").encode(),
+         "stl", sv, sf),
+        ("off", _off_text(verts, faces), "off", verts, faces),
+        ("xyz", "".join(f"{_fmt(a)} {_fmt(b)} {_fmt(c)}\n" for a, b, c in cloud).encode(), "xyz", cloud, None),
+        ("txt-csv", txt_lines.encode(), "txt", cloud, None),
+        ("pts", pts_lines.encode(), "pts", cloud, None),
+        ("npy", _npy(cloud), "npy", cloud, None),
+        ("npy-wide-float32", _npy(np.hstack([cloud, cloud]).astype(np.float32)), "npy", cloud, None),
+        ("npz-points-faces", _npz(points=verts, faces=faces.astype(np.int32)), "npz", verts, faces),
+        ("npz-vertices", _npz(vertices=cloud), "npz", cloud, None),
+    ]
+
+
+def test_round_trip_every_format_keeps_order(mesh, cloud) -> None:
+    verts, faces = mesh
+    seen = set()
+    for label, data, ft, exp_pts, exp_faces in _cases(verts, faces, cloud):
+        seen.add(ft)
+        scan = load_scan_bytes(data, ft)
+        assert scan.file_type == ft, label
+        assert scan.points.dtype == np.float64 and scan.points.shape == exp_pts.shape, label
+        # same order, same values: float32 formats (binary PLY, STL) stay within 1e-6 at this scale
+        np.testing.assert_allclose(scan.points, exp_pts, atol=1e-6, rtol=0, err_msg=label)
+        if exp_faces is None:
+            assert scan.faces is None and not scan.is_mesh, label
+        else:
+            assert scan.is_mesh and scan.faces.dtype == np.int64, label
+            np.testing.assert_array_equal(scan.faces, exp_faces, err_msg=label)
+    assert seen == set(SUPPORTED_TYPES)
+
+
+def test_ply_double_normals_exact_and_texture_not_opened(cloud, monkeypatch) -> None:
+    normals = cloud / np.linalg.norm(cloud, axis=1, keepdims=True)
+    data = _ply_double_with_normals(cloud, normals)
+    opened = []
+    real_open = builtins.open
+
+    def spy(file, *a, **k):
+        opened.append(str(file))
+        return real_open(file, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", spy)
+    monkeypatch.setattr(io, "open", spy)
+    scan = load_scan_bytes(data, "ply")
+    assert not any("hostname" in p for p in opened), opened
+    np.testing.assert_array_equal(scan.points, cloud)  # doubles: bit-exact
+    np.testing.assert_allclose(scan.normals, normals, atol=1e-12)
+
+
+def test_obj_mtllib_is_never_opened(tmp_path: Path, mesh, monkeypatch) -> None:
+    verts, faces = mesh
+    (tmp_path / "evil.mtl").write_text("newmtl skin\nmap_Kd /etc/hostname\n")
+    text = _obj_text(verts, faces).replace(b"does_not_exist.mtl", str(tmp_path / "evil.mtl").encode())
+    path = tmp_path / "scan.obj"
+    path.write_bytes(text)
+    opened = []
+    real_open = io.open
+
+    def spy(file, *a, **k):
+        opened.append(str(file))
+        return real_open(file, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", spy)
+    monkeypatch.setattr(io, "open", spy)
+    scan = load_scan(path)
+    assert opened == [str(path)]  # the scan itself, nothing it references
+    np.testing.assert_array_equal(scan.faces, faces)
+
+
+def test_refusing_resolver_refuses() -> None:
+    with pytest.raises(OSError):
+        scan_io._REFUSE.get("/etc/passwd")
+    assert scan_io._REFUSE.keys() == []
+
+
+def test_obj_quads_negative_indices_and_ngon_fan(cloud) -> None:
+    body = "".join(f"v {_fmt(a)} {_fmt(b)} {_fmt(c)} 0.1 0.2 0.3\n" for a, b, c in cloud)  # v with colours
+    body += "f 1 2 3 4\n"  # quad -> (0,1,2), (0,2,3)
+    body += "f -1 -2 -3\n"  # relative to the 300 vertices read so far
+    body += "f 5//1 6//1 7//1 8//1 9//1\n"  # pentagon, v//vn
+    scan = load_scan_bytes(body.encode(), "obj")
+    np.testing.assert_array_equal(scan.points, cloud)
+    np.testing.assert_array_equal(
+        scan.faces, [[0, 1, 2], [0, 2, 3], [299, 298, 297], [4, 5, 6], [4, 6, 7], [4, 7, 8]]
+    )
+
+
+def test_pts_header_and_extra_columns(cloud) -> None:
+    text = f"{len(cloud)}\n" + "".join(f"{a} {b} {c} -1200 10 20 30\n" for a, b, c in cloud)
+    np.testing.assert_allclose(load_scan_bytes(text.encode(), "pts").points, cloud, atol=1e-12)
+
+
+def test_sniff_summary(mesh) -> None:
+    verts, faces = mesh
+    s = sniff_scan_bytes(ply_bytes(verts, faces), "ply")
+    assert set(s) == {"file_type", "num_points", "num_faces", "bbox_min", "bbox_max"}
+    assert (s["file_type"], s["num_points"], s["num_faces"]) == ("ply", 162, 320)
+    np.testing.assert_allclose(s["bbox_min"], verts.min(axis=0), atol=1e-6)
+    np.testing.assert_allclose(s["bbox_max"], verts.max(axis=0), atol=1e-6)
+    json.dumps(s)  # plain JSON types for the API
+    with pytest.raises(ScanError):
+        sniff_scan_bytes(b"", "ply")
+
+
+def test_save_ply_round_trip_and_no_temp_left(tmp_path: Path, mesh) -> None:
+    verts, faces = mesh
+    out = tmp_path / "registered.ply"
+    save_ply(out, verts, faces)
+    save_ply(tmp_path / "cloud.ply", verts)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cloud.ply", "registered.ply"]
+    assert out.read_bytes().startswith(b"ply\nformat binary_little_endian")
+    scan = load_scan(out)
+    np.testing.assert_allclose(scan.points, verts, atol=1e-6)
+    np.testing.assert_array_equal(scan.faces, faces)
+    assert load_scan(tmp_path / "cloud.ply").faces is None
+
+
+def test_load_scan_too_large_from_file_size(tmp_path: Path, cloud) -> None:
+    p = tmp_path / "a.npy"
+    p.write_bytes(_npy(cloud))
+    with pytest.raises(ScanError) as ei:
+        load_scan(p, max_bytes=100)
+    assert (ei.value.code, ei.value.status) == ("too_large", 413)
+
+
+# --------------------------------------------------------------------------------------------------
+# hostile and malformed inputs: ScanError with the right code and status, and nothing else
+
+
+@pytest.mark.parametrize("ft", SUPPORTED_TYPES)
+@pytest.mark.parametrize("data", [b"", b"   \n\t\r\n"])
+def test_empty(ft, data) -> None:
+    e = _err(data, ft)
+    assert (e.code, e.status) == ("empty", 422)
+
+
+@pytest.mark.parametrize("ft", SUPPORTED_TYPES)
+def test_random_bytes(ft) -> None:
+    rng = np.random.default_rng(zlib.crc32(ft.encode()))
+    for n in (17, 84, 1000, 5000):
+        e = _err(rng.bytes(n), ft)
+        assert (e.code, e.status) == ("unparsable", 422), (ft, n, e.code, e.message)
+
+
+@pytest.mark.parametrize("ft", SUPPORTED_TYPES)
+def test_plain_text_is_unparsable(ft) -> None:
+    text = b"Dear team,\nplease find attached the scan of v 2 of the model.\nRegards\n"
+    e = _err(text, ft)
+    assert (e.code, e.status) == ("unparsable", 422), e.message
+
+
+def test_text_named_obj() -> None:
+    for text in (b"hello world\n", b"vertex list:\nv one two three\n", b"v 1 2\n" * 200):
+        e = _err(text, "obj")
+        assert (e.code, e.status) == ("unparsable", 422), text[:20]
+
+
+def test_truncated_binary_ply(mesh) -> None:
+    verts, faces = mesh
+    data = ply_bytes(verts, faces)
+    body = data.index(b"end_header\n") + len(b"end_header\n")
+    for cut in (3, 40, body - 3, body, body + 1, body + 12 * 50, len(data) - 1):
+        e = _err(data[:cut], "ply")
+        assert (e.code, e.status) == ("unparsable", 422), (cut, e.code)
+    e = _err(data + b"\x00" * 7, "ply")  # trailing junk: lengths disagree
+    assert e.code == "unparsable"
+
+
+def test_truncated_ascii_ply(mesh) -> None:
+    verts, faces = mesh
+    data = trimesh.Trimesh(verts, faces, process=False).export(file_type="ply", encoding="ascii")
+    for frac in (0.3, 0.6, 0.99):
+        e = _err(data[: int(len(data) * frac)], "ply")
+        assert (e.code, e.status) == ("unparsable", 422)
+
+
+def _header(fmt: str, n_vertex: int, n_face: int = 0) -> bytes:
+    h = f"ply\nformat {fmt} 1.0\nelement vertex {n_vertex}\nproperty float x\nproperty float y\nproperty float z\n"
+    if n_face:
+        h += f"element face {n_face}\nproperty list uchar int vertex_indices\n"
+    return (h + "end_header\n").encode()
+
+
+@pytest.mark.parametrize(
+    "data, ft",
+    [
+        (_header("ascii", 4_000_000_000) + b"0 0 0\n1 1 1\n", "ply"),
+        (_header("binary_little_endian", 4_000_000_000) + b"\x00" * 24, "ply"),
+        (_header("ascii", 200, 4_000_000_000) + b"0 0 0\n" * 200, "ply"),
+        (b"OFF\n4000000000 1 0\n0 0 0\n", "off"),
+        (b"4000000000\n0 0 0\n1 1 1\n", "pts"),
+        (_npy_header_only((4_000_000_000, 3)) + b"\x00" * 48, "npy"),
+    ],
+    ids=["ply-ascii-vertices", "ply-binary-vertices", "ply-faces", "off", "pts", "npy"],
+)
+def test_header_claiming_billions_is_refused_without_allocating(data, ft) -> None:
+    tracemalloc.start()
+    try:
+        e = _err(data, ft)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert (e.code, e.status) == ("too_many_points", 413)
+    assert peak < 5 * 2**20, peak  # nothing proportional to the claimed count
+
+
+def test_npz_member_claiming_billions() -> None:
+    z = io.BytesIO()
+    with zipfile.ZipFile(z, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("points.npy", _npy_header_only((4_000_000_000, 3)) + b"\x00" * 4096)
+    e = _err(z.getvalue(), "npz")
+    assert (e.code, e.status) == ("too_many_points", 413)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite(cloud, bad) -> None:
+    pts = cloud.copy()
+    pts[17, 1] = bad
+    for data, ft in [
+        (_npy(pts), "npy"),
+        (ply_bytes(pts), "ply"),
+        ("".join(f"{a} {b} {c}\n" for a, b, c in pts).encode(), "xyz"),
+        (_npz(points=pts), "npz"),
+    ]:
+        e = _err(data, ft)
+        assert (e.code, e.status) == ("non_finite", 422), ft
+    e = _err(b"1e999 0 0\n" + b"".join(f"{i} 0 0\n".encode() for i in range(200)), "xyz")  # overflow -> inf
+    assert e.code == "non_finite"
+
+
+def test_too_few_points(cloud) -> None:
+    e = _err(b"1 2 3\n", "xyz")
+    assert (e.code, e.status) == ("too_few_points", 422)
+    e = _err(_npy(np.tile([[1.0, 2.0, 3.0]], (500, 1))), "npy")  # 500 copies of one point
+    assert e.code == "too_few_points"
+    e = _err(ply_bytes(np.vstack([cloud[:50]] * 10)), "ply")  # 500 rows, 50 distinct
+    assert e.code == "too_few_points"
+    assert load_scan_bytes(_npy(cloud[:50]), "npy", min_points=50).num_points == 50
+
+
+def test_too_many_points_and_too_large(mesh, cloud) -> None:
+    verts, faces = mesh
+    for data, ft in [(_npy(cloud), "npy"), (ply_bytes(cloud), "ply"), (_obj_text(cloud, None), "obj"),
+                     (_npz(points=cloud), "npz"), ("".join(f"{a} {b} {c}\n" for a, b, c in cloud).encode(), "xyz"),
+                     (trimesh.Trimesh(verts, faces, process=False).export(file_type="stl"), "stl")]:
+        e = _err(data, ft, max_points=150, min_points=10)
+        assert (e.code, e.status) == ("too_many_points", 413), ft
+        e = _err(data, ft, max_bytes=len(data) - 1)
+        assert (e.code, e.status) == ("too_large", 413), ft
+        assert load_scan_bytes(data, ft, max_bytes=len(data)).num_points >= 150
+
+
+def test_npy_pickle_and_bad_arrays(cloud) -> None:
+    class Boom:
+        def __reduce__(self):  # would run at unpickling time
+            return (os.system, ("echo pwned",))
+
+    obj = np.empty(3, dtype=object)
+    obj[:] = [Boom(), 1, 2]
+    cases = {
+        "object": _npy(obj, allow_pickle=True),
+        "object-2d": _npy(np.array([[1, 2, 3]] * 200, dtype=object), allow_pickle=True),
+        "raw-pickle": pickle.dumps(cloud),
+        "two-columns": _npy(cloud[:, :2]),
+        "one-d": _npy(cloud.ravel()),
+        "bool": _npy(cloud > 0),
+        "complex": _npy(cloud.astype(np.complex128)),
+        "structured": _npy(np.zeros(200, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])),
+        "truncated": _npy(cloud)[:-10],
+    }
+    for label, data in cases.items():
+        e = _err(data, "npy")
+        assert (e.code, e.status) == ("unparsable", 422), label
+
+
+def test_npz_bad(cloud) -> None:
+    cases = {
+        "no-key": _npz(arr_0=cloud),
+        "wrong-key": _npz(pts=cloud, faces=np.zeros((1, 3), dtype=np.int64)),
+        "faces-float": _npz(points=cloud, faces=np.zeros((2, 3))),
+        "faces-quads": _npz(points=cloud, faces=np.zeros((2, 4), dtype=np.int64)),
+        "faces-out-of-range": _npz(points=cloud, faces=np.array([[0, 1, 300]])),
+        "faces-negative": _npz(points=cloud, faces=np.array([[0, 1, -1]])),
+        "points-object": _npz(points=np.array([[1, 2, 3]] * 200, dtype=object)),
+        "npy-not-zip": _npy(cloud),
+    }
+    for label, data in cases.items():
+        e = _err(data, "npz")
+        assert (e.code, e.status) == ("unparsable", 422), (label, e.code)
+    assert "points" in _err(_npz(arr_0=cloud), "npz").message
+
+
+def test_faces_out_of_range(cloud) -> None:
+    n = len(cloud)
+    ascii_ply = _header("ascii", n, 2) + b"".join(f"{a} {b} {c}\n".encode() for a, b, c in cloud)
+    for bad in (n, -1):
+        data = ascii_ply + b"3 0 1 2\n" + f"3 0 1 {bad}\n".encode()
+        assert _err(data, "ply").code == "unparsable"
+    obj = "".join(f"v {a} {b} {c}\n" for a, b, c in cloud)
+    for face in (f"f 1 2 {n + 1}\n", "f 0 1 2\n", f"f 1 2 -{n + 1}\n", "f 1 2\n", "f a b c\n"):
+        assert _err((obj + face).encode(), "obj").code == "unparsable", face
+    off = f"OFF\n{n} 1 0\n" + "".join(f"{a} {b} {c}\n" for a, b, c in cloud) + f"3 0 1 {n}\n"
+    assert _err(off.encode(), "off").code == "unparsable"
+
+
+def test_pts_count_mismatch_and_ragged(cloud) -> None:
+    rows = "".join(f"{a} {b} {c}\n" for a, b, c in cloud)
+    assert _err(f"{len(cloud) + 5}\n{rows}".encode(), "pts").code == "unparsable"
+    assert _err((rows + "1 2\n").encode(), "xyz").code == "unparsable"
+    assert _err(b"\xff\xfe" + rows.encode("utf-16-le"), "xyz").code == "unparsable"  # NUL bytes
+
+
+def test_not_bytes() -> None:
+    assert _err("1 2 3\n", "xyz").code == "unparsable"
+
+
+def test_mutation_fuzz_never_escapes(mesh, cloud) -> None:
+    """Random byte flips, insertions and truncations of valid files: a Scan or a ScanError, nothing else."""
+    verts, faces = mesh
+    rng = np.random.default_rng(RNG_SEED + 7)
+    seeds = [(d, ft) for _, d, ft, _, _ in _cases(verts[:120], faces[faces.max(axis=1) < 120], cloud[:120])]
+    for data, ft in seeds:
+        for _ in range(12):
+            b = bytearray(data)
+            op = rng.integers(3)
+            if op == 0:
+                for i in rng.integers(0, len(b), size=rng.integers(1, 8)):
+                    b[i] = int(rng.integers(256))
+            elif op == 1:
+                i = int(rng.integers(len(b)))
+                b[i:i] = rng.bytes(int(rng.integers(1, 16)))
+            else:
+                del b[int(rng.integers(len(b))):]
+            try:
+                scan = load_scan_bytes(bytes(b), ft, min_points=10)
+            except ScanError as e:
+                assert e.code in {"unparsable", "empty", "non_finite", "too_few_points", "too_many_points",
+                                  "too_large"} and e.status in (413, 422), (ft, e.code)
+            else:
+                assert scan.points.ndim == 2 and scan.points.shape[1] == 3 and np.isfinite(scan.points).all()
+                if scan.faces is not None:
+                    assert scan.faces.min() >= 0 and scan.faces.max() < len(scan.points)
+
+
+# --------------------------------------------------------------------------------------------------
+# normalisation
+
+_AXES = {"+x": [1, 0, 0], "-x": [-1, 0, 0], "+y": [0, 1, 0], "-y": [0, -1, 0], "+z": [0, 0, 1], "-z": [0, 0, -1]}
+
+
+@pytest.mark.parametrize("up", list(_AXES))
+def test_parse_up_axis_is_proper_rotation_onto_y(up) -> None:
+    r = parse_up_axis(up)
+    assert r.shape == (3, 3)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-15)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_array_equal(r @ np.array(_AXES[up], float), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(parse_up_axis(up.upper()), r)
+    r[0, 0] = 42.0  # a copy: callers cannot corrupt the table
+    assert parse_up_axis(up)[0, 0] != 42.0
+
+
+@pytest.mark.parametrize("bad", ["y+", "up", "+w", "", "++y", "xy", None, 3, "+"])
+def test_parse_up_axis_bad(bad) -> None:
+    with pytest.raises(ScanError) as ei:
+        parse_up_axis(bad)
+    assert (ei.value.code, ei.value.status) == ("bad_option", 422)
+
+
+def test_bare_axis_means_positive() -> None:
+    np.testing.assert_array_equal(parse_up_axis("z"), parse_up_axis("+z"))
+    np.testing.assert_array_equal(parse_up_axis(" -X "), parse_up_axis("-x"))
+
+
+@pytest.mark.parametrize("bad", ["inch", "M2", "", None, 1.0, "km"])
+def test_parse_units_bad(bad) -> None:
+    with pytest.raises(ScanError) as ei:
+        parse_units(bad)
+    assert (ei.value.code, ei.value.status) == ("bad_option", 422)
+    with pytest.raises(ScanError):
+        normalize(np.zeros((5, 3)) + np.arange(5)[:, None], units=bad)
+
+
+@pytest.mark.parametrize("units, per_m", [("m", 1.0), ("cm", 100.0), ("mm", 1000.0)])
+@pytest.mark.parametrize("up", list(_AXES))
+def test_normalize_round_trip_every_axis_and_unit(up, units, per_m) -> None:
+    rng = np.random.default_rng(RNG_SEED + 3)
+    # a body-like blob in metres, Y up, off-centre; then expressed in the scan's frame and units
+    body_m = rng.uniform(-1, 1, size=(2000, 3)) * [0.25, 0.9, 0.15] + [3.0, 1.0, -2.0]
+    r = parse_up_axis(up)
+    scan = (body_m @ r) * per_m  # inverse rotation: scan frame has `up` as its up axis
+    out, norm = normalize(scan, up=up, units=units)
+    np.testing.assert_allclose(norm.invert(out), scan, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(norm.apply(scan), out, atol=1e-12)
+    ext = out.max(axis=0) - out.min(axis=0)
+    assert ext.max() == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose((out.max(axis=0) + out.min(axis=0)) / 2, 0.0, atol=1e-12)
+    assert int(np.argmax(ext)) == 1  # the body's height ends up along Y
+    # the up direction in the scan's frame maps to +Y
+    d = norm.apply(scan[:1] + np.array(_AXES[up], float) * per_m) - out[:1]
+    np.testing.assert_allclose(d / np.linalg.norm(d), [[0.0, 1.0, 0.0]], atol=1e-12)
+    # metric view for the body model: metres, Y up, the original body
+    np.testing.assert_allclose(norm.to_metres_frame(scan), body_m, atol=1e-9)
+    np.testing.assert_allclose(norm.normalized_to_metres(out), body_m, atol=1e-9)
+    assert norm.scale == pytest.approx(1.0 / np.ptp(body_m, axis=0).max(), rel=1e-12)
+    # serialisable, and the copy behaves identically
+    again = Normalization.from_dict(json.loads(json.dumps(norm.to_dict())))
+    np.testing.assert_allclose(again.invert(out), scan, atol=1e-9, rtol=0)
+    assert norm.to_dict()["units"] == units and norm.to_dict()["up"] == up
+
+
+def test_normalize_refuses_degenerate() -> None:
+    for pts, code in [(np.ones((10, 3)), "too_few_points"), (np.zeros((0, 3)), "empty"),
+                      (np.array([[0, 0, 0], [1, np.nan, 0]]), "non_finite"), (np.zeros((4, 2)), "unparsable")]:
+        with pytest.raises(ScanError) as ei:
+            normalize(pts)
+        assert ei.value.code == code
