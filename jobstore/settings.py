@@ -1,0 +1,92 @@
+"""The one Settings object of the service, shared by the API and the workers.
+
+It lives in the light shared package (no web, no torch) so that the API (``service``) and the workers
+(``worker``) read the same configuration without ``worker`` importing ``service``; ``service.settings``
+re-exports it. Every field is read from ``NFICP_<NAME>``; the broker URL also from ``REDIS_URL``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import AliasChoices, Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="NFICP_", extra="ignore", populate_by_name=True)
+
+    # --- where things live -------------------------------------------------------------------------
+    data_dir: Path = Field(Path("data"), description="Artifact storage shared by the API and every worker.")
+    broker_url: str | None = Field(
+        None,
+        validation_alias=AliasChoices("NFICP_BROKER_URL", "REDIS_URL"),
+        description="Redis URL: Celery broker and system of record for jobs. Unset: `nficp serve` starts "
+        "an embedded Redis; the API and a lone worker use redis://127.0.0.1:6379/0.",
+    )
+    key_prefix: str = Field("nficp", description="Prefix of every Redis key we and Celery write.")
+    app_name: str = Field("nficp", description="Celery app name.")
+    queue: str = Field("nficp", description="Celery queue the API sends jobs to and workers consume.")
+
+    # --- API ---------------------------------------------------------------------------------------
+    api_keys: str = Field("", description="Comma-separated API keys; empty = no auth on /v1.")
+    rate_limit_per_minute: int = Field(1200, ge=0, description="Requests per minute per API key (or client "
+                                       "address without auth) on /v1; 0 = unlimited.")
+    cors_origins: str = Field("", description="Comma-separated allowed CORS origins; empty = CORS off.")
+    max_upload_bytes: int = Field(200_000_000, gt=0, description="Cap on one uploaded scan, in bytes received.")
+    max_points: int = Field(2_000_000, gt=0, description="Cap on the points (vertices) of one scan.")
+    min_points: int = Field(100, gt=0, description="Fewest points a scan may have.")
+    max_batch_files: int = Field(64, gt=0, description="Most scans in one batch.")
+    upload_chunk_bytes: int = Field(1 << 20, gt=0, description="Chunk size uploads are written to disk with.")
+    readiness_cache_seconds: float = Field(3.0, ge=0, description="How long /readyz reuses its last check.")
+
+    # --- workers -----------------------------------------------------------------------------------
+    checkpoint: str | None = Field(None, description="Engine checkpoint; default: the one in the repository.")
+    device: str = Field("auto", description="Worker device: auto, cpu or cuda.")
+    max_attempts: int = Field(3, ge=1, description="Deliveries of one job before it fails as too_many_attempts.")
+    visibility_timeout: int = Field(3600, gt=0, description="Seconds before Redis re-delivers an unacked job "
+                                    "(a worker died): must exceed the hard time limit.")
+    unacked_restore_interval: int = Field(10, gt=0, description="Seconds between a worker's sweeps that "
+                                          "re-queue jobs of dead workers.")
+    task_soft_time_limit: int = Field(1500, gt=0, description="Seconds before a job is asked to stop (fails "
+                                      "as timeout).")
+    task_time_limit: int = Field(1800, gt=0, description="Seconds before a job's process is killed.")
+    worker_max_memory_per_child_kb: int = Field(8_000_000, gt=0, description="Resident kB after which a "
+                                                "worker child is replaced once its job ends.")
+    engine_load_timeout: float = Field(900.0, gt=0, description="Seconds a job waits for its process's engine.")
+    heartbeat_seconds: float = Field(5.0, gt=0, description="How often a worker process says it is alive.")
+
+    log_level: str = Field("INFO", description="Logging level.")
+
+    @model_validator(mode="after")
+    def _limits_below_visibility(self) -> "Settings":
+        # A job still running when its visibility timeout passes is handed to a second worker: keep both
+        # time limits strictly inside it so a delivery only reappears once its first run is surely over.
+        if not self.task_soft_time_limit < self.task_time_limit < self.visibility_timeout:
+            raise ValueError(
+                "need task_soft_time_limit < task_time_limit < visibility_timeout, got "
+                f"{self.task_soft_time_limit}, {self.task_time_limit}, {self.visibility_timeout}"
+            )
+        if self.min_points > self.max_points:
+            raise ValueError("min_points must not exceed max_points")
+        return self
+
+    @property
+    def redis_url(self) -> str:
+        return self.broker_url or DEFAULT_BROKER_URL
+
+    @property
+    def api_key_list(self) -> list[str]:
+        return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

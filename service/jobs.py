@@ -1,0 +1,185 @@
+"""Job logic behind the thin routes: submit, view, cancel, batches, pairwise correspondence."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNNING, STATUSES, SUCCEEDED,
+                      TERMINAL, Job, new_id)
+from jobstore.queue import CORRESPOND_TASK, REGISTER_TASK
+
+from .errors import APIError, not_found
+from .schemas import BatchView, JobOptions, JobView
+from .state import ServiceState
+from .uploads import UploadedFile, move_into, validate_scan
+
+log = logging.getLogger("nficp.api")
+
+
+def links(job: Job) -> dict[str, str]:
+    base = f"/v1/jobs/{job.id}"
+    out = {"self": base, "result": f"{base}/result"}
+    if job.kind == KIND_REGISTER:
+        out.update(mesh=f"{base}/mesh", correspondences=f"{base}/correspondences")
+    else:
+        out["matches"] = f"{base}/matches"
+    if job.batch_id:
+        out["batch"] = f"/v1/batches/{job.batch_id}"
+    return out
+
+
+def view(job: Job) -> JobView:
+    return JobView(
+        id=job.id, kind=job.kind, status=job.status, created_at=job.created_at, updated_at=job.updated_at,
+        started_at=job.started_at, finished_at=job.finished_at, attempts=job.attempts, options=job.options,
+        inputs=job.inputs, progress=job.progress or {}, error=job.error, timings=job.timings,
+        batch_id=job.batch_id, checkpoint_id=job.checkpoint_id, files_deleted=job.files_deleted,
+        links=links(job),
+    )
+
+
+def get_job(state: ServiceState, job_id: str) -> Job:
+    job = state.store.get(job_id)
+    if job is None:
+        raise not_found()
+    return job
+
+
+def _enqueue(state: ServiceState, job: Job) -> None:
+    task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
+    # Task id = job id, so the broker's message and our record name the same thing.
+    state.producer.send_task(task, args=[job.id], task_id=job.id, queue=state.settings.queue)
+
+
+def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:
+    points = []
+    for f in files:
+        try:
+            points.append(validate_scan(f.tmp_path, f.file_type, state.settings))
+        except APIError as e:
+            if len(files) > 1:
+                e.message = f"{f.field} #{files.index(f) + 1} ({f.filename or 'unnamed'}): {e.message}"
+            raise
+    return points
+
+
+def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
+                         options: JobOptions, principal: str, batch_id: str | None = None,
+                         job_ids: list[str] | None = None) -> list[Job]:
+    """Move validated uploads into their job folders, write the records, then enqueue.
+
+    The record exists before the message, so a worker never receives a job it cannot find.
+    """
+    jobs = []
+    ids = job_ids or [new_id() for _ in files]
+    try:
+        for job_id, f, n in zip(ids, files, points):
+            move_into(f.tmp_path, state.artifacts.scan_path(job_id, f.file_type, create=True))
+            inputs = [{"slot": "scan", "file_type": f.file_type, "bytes": f.size, "points": n,
+                       "filename": f.filename}]
+            jobs.append(state.store.create(job_id, KIND_REGISTER, options=options.engine_options(),
+                                           inputs=inputs, batch_id=batch_id, principal=principal))
+        if batch_id:
+            state.store.create_batch(batch_id, ids)
+        for job in jobs:
+            _enqueue(state, job)
+    except BaseException:
+        _undo(state, ids)
+        raise
+    for job in jobs:
+        log.info("job queued", extra={"job_id": job.id, "batch_id": batch_id})
+    return jobs
+
+
+def _undo(state: ServiceState, job_ids: list[str]) -> None:
+    """A submission that failed half-way (broker down) leaves no files and, where possible, no records.
+    A message already sent for a removed record is dropped by the worker (no record: nothing to run)."""
+    for job_id in job_ids:
+        state.artifacts.delete(job_id)
+        try:
+            state.store.delete(job_id)
+        except Exception:
+            log.warning("could not remove the record of a failed submission", extra={"job_id": job_id})
+
+
+def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | str], points: dict[str, int],
+                          options: JobOptions, principal: str, job_id: str | None = None) -> Job:
+    """``sides`` maps scan_a/scan_b to an upload or a finished registration job's id."""
+    job_id = job_id or new_id()
+    inputs, sources = [], {}
+    for slot in ("scan_a", "scan_b"):
+        side = sides[slot]
+        if isinstance(side, str):
+            src = state.store.get(side)
+            if src is None:
+                raise APIError(404, "not_found", f"no such job {side!r} ({slot})")
+            if src.kind != KIND_REGISTER or src.status != SUCCEEDED or src.files_deleted:
+                raise APIError(409, "not_ready", f"job {side} ({slot}) is not a finished registration "
+                               f"(status {src.status})")
+            inp = src.inputs[0]
+            sources[slot] = (state.artifacts.scan_path(src.id, inp["file_type"]), inp)
+        else:
+            sources[slot] = (side.tmp_path, {"file_type": side.file_type, "bytes": side.size,
+                                             "points": points[slot], "filename": side.filename})
+    for slot, (path, inp) in sources.items():
+        dst = state.artifacts.scan_path(job_id, inp["file_type"], slot=slot, create=True)
+        if isinstance(sides[slot], str):
+            # Our own copy: the source job may be deleted while this one waits.
+            state.artifacts.link_or_copy(path, dst)
+        else:
+            move_into(path, dst)
+        inputs.append({"slot": slot, "file_type": inp["file_type"], "bytes": inp["bytes"],
+                       "points": inp.get("points"), "filename": inp.get("filename"),
+                       "source_job": sides[slot] if isinstance(sides[slot], str) else None})
+    try:
+        job = state.store.create(job_id, KIND_CORRESPONDENCE, options=options.engine_options(), inputs=inputs,
+                                 principal=principal)
+        _enqueue(state, job)
+    except BaseException:
+        _undo(state, [job_id])
+        raise
+    log.info("correspondence queued", extra={"job_id": job.id})
+    return job
+
+
+def cancel(state: ServiceState, job_id: str) -> Job:
+    """Cancel a queued or running job (its worker stops at the next stage) and delete its files."""
+    job = get_job(state, job_id)
+    if not job.terminal:
+        state.store.transition(job.id, CANCELED, allowed_from=(QUEUED, RUNNING),
+                               error={"code": "canceled", "message": "canceled by the client"})
+    state.artifacts.delete(job.id)
+    state.store.update(job.id, files_deleted=True)
+    log.info("job deleted", extra={"job_id": job.id})
+    return get_job(state, job_id)
+
+
+def artifact_file(state: ServiceState, job_id: str, name: str) -> Path:
+    job = get_job(state, job_id)
+    if name in ("mesh", "correspondences") and job.kind != KIND_REGISTER:
+        raise APIError(404, "not_found", f"a {job.kind} job has no {name}")
+    if name == "matches" and job.kind != KIND_CORRESPONDENCE:
+        raise APIError(404, "not_found", "only a correspondence job has matches")
+    if job.files_deleted:
+        raise APIError(410, "gone", "the job's files were deleted")
+    if job.status != SUCCEEDED:
+        code = "not_ready" if job.status not in TERMINAL else f"job_{job.status}"
+        raise APIError(409, code, f"the job is {job.status}; artifacts exist once it has succeeded")
+    path = state.artifacts.artifact_path(job.id, name)
+    if not path.is_file():
+        raise APIError(410, "gone", f"the job's {name} is missing from storage")
+    return path
+
+
+def batch_view(state: ServiceState, batch_id: str) -> BatchView:
+    batch = state.store.get_batch(batch_id)
+    if batch is None:
+        raise not_found("batch")
+    jobs = [j for j in state.store.get_many(batch["jobs"]) if j is not None]
+    counts = {s: 0 for s in STATUSES}
+    for j in jobs:
+        counts[j.status] += 1
+    return BatchView(id=batch["id"], created_at=batch["created_at"], counts=counts,
+                     done=all(j.terminal for j in jobs), jobs=[view(j) for j in jobs],
+                     links={"self": f"/v1/batches/{batch['id']}"})

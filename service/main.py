@@ -1,0 +1,66 @@
+"""The FastAPI app. ``create_app()`` builds one from settings; ``app`` is the default for uvicorn.
+
+This process never imports torch: uploads are validated with ``model.scan_io`` (numpy/trimesh) and jobs
+are sent to workers by task name.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from fastapi import FastAPI, Request
+from fastapi.middleware.cors import CORSMiddleware
+
+from jobstore.logs import configure_logging
+
+from . import errors
+from .metrics import build_registry
+from .routes import batches, correspondences, health, jobs
+from .settings import Settings, get_settings
+from .state import ServiceState
+
+log = logging.getLogger("nficp.api")
+
+DESCRIPTION = """Registers 3D human scans: upload a scan, poll the job, fetch the registered body model,
+mesh and per-point correspondences. Every error is JSON `{"error": {"code", "message"}}`."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    configure_logging(settings.log_level)
+    import model.scan_io  # noqa: F401  (the upload validator: load it now, not on the first upload)
+    app = FastAPI(title="nficp registration service", version="1.0.0", description=DESCRIPTION)
+    state = ServiceState.build(settings)
+    app.state.svc = state
+    app.state.metrics_registry, submit_hist = build_registry(state)
+    errors.install(app)
+    if settings.cors_origin_list:  # off unless origins are configured
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origin_list,
+                           allow_methods=["GET", "POST", "DELETE"], allow_headers=["*"])
+
+    @app.middleware("http")
+    async def access_log(request: Request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        dt = time.perf_counter() - t0
+        if request.method == "POST" and response.status_code == 202:
+            submit_hist.observe(dt)
+        if request.url.path not in ("/healthz", "/readyz", "/metrics"):
+            log.info("request", extra={"method": request.method, "path": request.url.path,
+                                       "status_code": response.status_code,
+                                       "duration_ms": round(dt * 1000, 1)})
+        return response
+
+    for r in (jobs.router, batches.router, correspondences.router, health.router):
+        app.include_router(r)
+    return app
+
+
+def __getattr__(name: str):
+    # ``service.main:app`` for uvicorn, built on first use so importing this module needs no Redis config.
+    if name == "app":
+        global app
+        app = create_app()
+        return app
+    raise AttributeError(name)

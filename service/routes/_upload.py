@@ -1,0 +1,63 @@
+"""Shared plumbing of the upload routes: idempotency reservation, streamed parse, threadpool finalize."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from fastapi import Request
+from starlette.concurrency import run_in_threadpool
+
+from ..errors import APIError
+from ..state import ServiceState
+from ..uploads import ParsedForm, parse_multipart
+
+# While an upload is in flight its key is held briefly; once the job exists the key lasts a day.
+_RESERVE_S, _KEEP_S = 300, 86400
+
+
+def svc(request: Request) -> ServiceState:
+    return request.app.state.svc
+
+
+def idempotency_key(request: Request) -> str | None:
+    key = request.headers.get("idempotency-key")
+    if key is None:
+        return None
+    key = key.strip()
+    if not key or len(key) > 200 or not key.isprintable():
+        raise APIError(400, "bad_request", "Idempotency-Key must be 1-200 printable characters")
+    return key
+
+
+def multipart_form(state: ServiceState, request: Request, *, file_fields: set[str], text_fields: set[str],
+                   max_files: int):
+    s = state.settings
+    return parse_multipart(
+        request, incoming=state.artifacts.root / "incoming", file_fields=file_fields, text_fields=text_fields,
+        max_files=max_files, max_file_bytes=s.max_upload_bytes,
+        max_total_bytes=s.max_upload_bytes * max_files + 1_000_000, chunk_bytes=s.upload_chunk_bytes)
+
+
+async def with_idempotency(state: ServiceState, request: Request, principal: str, target_id: str,
+                           replay: Callable[[str], object], work: Callable[[], object]):
+    """Run ``work`` once per Idempotency-Key: a retry of a created resource gets ``replay(existing_id)``."""
+    key = idempotency_key(request)
+    if key is None:
+        return await work()
+    existing = await run_in_threadpool(state.store.reserve_idempotency, principal, key, target_id, _RESERVE_S)
+    if existing is not None:
+        found = await run_in_threadpool(replay, existing)
+        if found is None:
+            raise APIError(409, "in_progress", "a request with this Idempotency-Key is still being handled")
+        return found
+    try:
+        out = await work()
+    except BaseException:
+        await run_in_threadpool(state.store.release_idempotency, principal, key, target_id)
+        raise
+    await run_in_threadpool(state.store.r.expire, state.store.k("idem", principal, key), _KEEP_S)
+    return out
+
+
+def record_upload(state: ServiceState, form: ParsedForm) -> None:
+    state.telemetry.add_upload_bytes(sum(f.size for f in form.files))

@@ -1,0 +1,110 @@
+"""Request and response models of the HTTP API (v1). No logic here."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+JobKind = Literal["register", "correspondence"]
+NFICP_STEPS_MAX = 200
+
+
+class JobOptions(BaseModel):
+    """Options of a job; sent as the JSON form field ``options``. Unset fields take the engine's defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    refinement: Literal["none", "chamfer", "detail"] | None = Field(
+        None, description="none: body-model fit only; chamfer: Chamfer refinement; detail: +D displacements.")
+    up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = Field(None, description="Scan up axis (+y).")
+    units: Literal["m", "cm", "mm"] | None = Field(None, description="Units of the scan's coordinates.")
+    kind: Literal["full", "partial", "cluttered"] | None = Field(
+        None, description="full scan, single-view partial scan, or scan with clutter/outliers.")
+    device: Literal["auto", "cpu", "cuda"] | None = Field(None, description="Device hint for the worker.")
+    nficp_steps: int | None = Field(None, ge=0, le=NFICP_STEPS_MAX, description="NF-ICP steps per scan.")
+
+    def engine_options(self) -> dict:
+        return self.model_dump(exclude_none=True)
+
+
+class ErrorInfo(BaseModel):
+    code: str = Field(..., description="Stable machine-readable code, e.g. unparsable, too_large.")
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorInfo
+
+
+class StageInfo(BaseModel):
+    fraction: float = 0.0
+    started_at: float | None = None
+    seconds: float | None = None
+
+
+class Progress(BaseModel):
+    stage: str | None = Field(None, description="Stage running now (or last run).")
+    fraction: float = Field(0.0, ge=0.0, le=1.0, description="Whole-job progress estimate.")
+    stages: dict[str, StageInfo] = Field(default_factory=dict)
+
+
+class InputInfo(BaseModel):
+    slot: str = Field(..., description="scan, or scan_a / scan_b for a correspondence job.")
+    file_type: str
+    bytes: int
+    points: int | None = None
+    filename: str | None = Field(None, description="The client's filename, for display only.")
+    source_job: str | None = Field(None, description="For a correspondence from finished jobs.")
+
+
+class JobView(BaseModel):
+    id: str
+    kind: JobKind
+    status: JobStatus
+    created_at: float
+    updated_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    attempts: int = 0
+    options: dict = Field(default_factory=dict)
+    inputs: list[InputInfo] = Field(default_factory=list)
+    progress: Progress = Field(default_factory=Progress)
+    error: ErrorInfo | None = None
+    timings: dict[str, float] = Field(default_factory=dict, description="queued_s, run_s, total_s.")
+    batch_id: str | None = None
+    checkpoint_id: str | None = None
+    files_deleted: bool = False
+    links: dict[str, str] = Field(default_factory=dict)
+
+
+class BatchView(BaseModel):
+    id: str
+    created_at: float
+    counts: dict[str, int] = Field(..., description="Jobs of the batch by status.")
+    done: bool = Field(..., description="Every job has finished (succeeded, failed or canceled).")
+    jobs: list[JobView]
+    links: dict[str, str] = Field(default_factory=dict)
+
+
+class CorrespondenceFromJobs(BaseModel):
+    """JSON body of POST /v1/correspondences between two finished registration jobs."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    job_a: str
+    job_b: str
+    options: JobOptions | None = None
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Readiness(BaseModel):
+    ready: bool
+    broker: bool
+    workers: int = Field(..., description="Worker processes with the engine loaded that answered lately.")
+    checkpoints: list[str] = Field(default_factory=list)
+    detail: str | None = None

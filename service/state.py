@@ -1,0 +1,51 @@
+"""What one API process holds: settings, the job store, artifact storage, telemetry and the producer."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import redis
+from celery import Celery
+
+from jobstore import ArtifactStore, JobStore, Settings, Telemetry
+from jobstore.queue import make_producer
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    redis: redis.Redis
+    store: JobStore
+    artifacts: ArtifactStore
+    telemetry: Telemetry
+    producer: Celery
+    _ready_cache: tuple[float, dict] | None = field(default=None, repr=False)
+
+    @classmethod
+    def build(cls, settings: Settings) -> "ServiceState":
+        r = redis.Redis.from_url(settings.redis_url, decode_responses=True, socket_connect_timeout=2,
+                                 socket_timeout=5, health_check_interval=30)
+        return cls(settings=settings, redis=r, store=JobStore(r, settings.key_prefix),
+                   artifacts=ArtifactStore(settings.data_dir), telemetry=Telemetry(r, settings.key_prefix),
+                   producer=make_producer(settings))
+
+    def readiness(self) -> dict:
+        """Broker reachable and a worker with the engine loaded heard from lately; cached for a few
+        seconds so a probe storm does not become a Redis storm."""
+        now = time.monotonic()
+        if self._ready_cache and now - self._ready_cache[0] < self.settings.readiness_cache_seconds:
+            return self._ready_cache[1]
+        out = {"ready": False, "broker": False, "workers": 0, "checkpoints": [], "detail": None}
+        try:
+            out["broker"] = bool(self.redis.ping())
+            workers = [w for w in self.telemetry.live_workers() if w.get("model_loaded")]
+            out["workers"] = len(workers)
+            out["checkpoints"] = sorted({str(w.get("checkpoint_id")) for w in workers})
+            out["ready"] = out["workers"] > 0
+            if not out["ready"]:
+                out["detail"] = "no worker with the engine loaded has answered yet"
+        except redis.RedisError as e:
+            out["detail"] = f"broker unreachable: {e.__class__.__name__}"
+        self._ready_cache = (now, out)
+        return out

@@ -1,0 +1,62 @@
+"""Progress by stage, published into the job record as the engine calls ``progress(stage, fraction)``;
+also where a running job notices it was canceled (the engine stops at its next stage)."""
+
+from __future__ import annotations
+
+import time
+
+from jobstore import RUNNING
+
+# Rough share of a job's time per stage, for a whole-job fraction a client can show.
+STAGE_WEIGHTS = {"load": 0.03, "normalize": 0.02, "nficp": 0.35, "descent": 0.1, "fit": 0.2,
+                 "refine": 0.2, "correspond": 0.07, "write": 0.03}
+
+
+class JobCanceled(Exception):
+    pass
+
+
+class ProgressReporter:
+    def __init__(self, store, telemetry, job_id: str, min_interval_s: float = 0.25):
+        self.store, self.telemetry, self.job_id = store, telemetry, job_id
+        self.stages: dict[str, dict] = {}
+        self.current: str | None = None
+        self.min_interval_s = min_interval_s
+        self._last_write = 0.0
+
+    def _close_current(self, now: float) -> None:
+        cur = self.stages.get(self.current or "")
+        if cur and cur.get("seconds") is None:
+            cur["seconds"] = round(now - cur["started_at"], 4)
+            cur["fraction"] = 1.0
+            self.telemetry.observe_stage(self.current, cur["seconds"])
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.time()
+        fraction = min(1.0, max(0.0, float(fraction)))
+        if stage != self.current:
+            self._close_current(now)
+            self.current = stage
+            self.stages.setdefault(stage, {"fraction": 0.0, "started_at": now, "seconds": None})
+        st = self.stages[stage]
+        st["fraction"] = fraction
+        if fraction >= 1.0 and st.get("seconds") is None:
+            st["seconds"] = round(now - st["started_at"], 4)
+            self.telemetry.observe_stage(stage, st["seconds"])
+        # Every call checks for cancellation; writes are throttled but stage changes always land.
+        if self.store.status(self.job_id) != RUNNING:
+            raise JobCanceled()
+        if fraction in (0.0, 1.0) or now - self._last_write >= self.min_interval_s:
+            self.store.update(self.job_id, progress=self.snapshot())
+            self._last_write = now
+
+    def snapshot(self, fraction: float | None = None) -> dict:
+        done = 0.0
+        for name, st in self.stages.items():
+            done += STAGE_WEIGHTS.get(name, 0.05) * st["fraction"]
+        total = sum(STAGE_WEIGHTS.values())
+        return {"stage": self.current, "fraction": round(fraction if fraction is not None else min(1.0, done / total), 4),
+                "stages": self.stages}
+
+    def finish(self) -> None:
+        self._close_current(time.time())
