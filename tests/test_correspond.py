@@ -1,0 +1,31 @@
+import numpy as np
+
+from model.correspond import scan_body_correspondences, scan_to_scan
+from model.synthetic import ScanOptions, make_bodies, make_scan
+
+
+def test_scan_body_correspondences_match_truth_and_flag_clutter(body_model, rng):
+    body = make_bodies(body_model, 1, rng)[0]
+    scan = make_scan(body, ScanOptions(num_points=4000, noise=0.0, clutter=0.2), rng)
+    corr = scan_body_correspondences(scan.points, body.vertices)
+    body_pts = scan.vertex_of_point >= 0
+    # clutter far from the body is refused; body points find a vertex within 2 cm of their true one
+    far = ~body_pts & (np.linalg.norm(scan.points[:, None] - body.vertices[None, ::50], axis=2).min(1) > 0.1)
+    assert (corr.scan_to_template[far] == -1).all()
+    assert (corr.scan_to_template[body_pts] >= 0).mean() > 0.99
+    d = np.linalg.norm(body.vertices[corr.scan_to_template[body_pts]] - body.vertices[scan.vertex_of_point[body_pts]], axis=1)
+    assert np.median(d) < 0.02
+    assert corr.template_to_scan.shape == (body_model.num_vertices,) and corr.template_to_scan.dtype == np.int32
+
+
+def test_scan_to_scan_through_the_body(body_model, rng):
+    a_body, b_body = make_bodies(body_model, 2, rng)
+    a = make_scan(a_body, ScanOptions(num_points=3000, noise=0.0), rng)
+    b = make_scan(b_body, ScanOptions(num_points=3000, noise=0.0), rng)
+    ca = scan_body_correspondences(a.points, a_body.vertices)
+    cb = scan_body_correspondences(b.points, b_body.vertices)
+    a_to_b, b_to_a = scan_to_scan(ca, cb)
+    assert a_to_b.shape == (3000,) and b_to_a.shape == (3000,)
+    truth = b_body.vertices[a.vertex_of_point]
+    err = np.linalg.norm(b.points[a_to_b] - truth, axis=1)
+    assert np.mean(err) < 0.03
