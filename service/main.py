@@ -54,7 +54,31 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     for r in (jobs.router, batches.router, correspondences.router, health.router):
         app.include_router(r)
+    _document_form_schemas(app)
     return app
+
+
+def _document_form_schemas(app: FastAPI) -> None:
+    """The upload routes parse their bodies themselves (streaming); put the models they accept into the
+    OpenAPI components so the document names them."""
+    from fastapi.openapi.utils import get_openapi
+
+    from .schemas import CorrespondenceFromJobs, JobOptions
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        comps = doc.setdefault("components", {}).setdefault("schemas", {})
+        for model in (JobOptions, CorrespondenceFromJobs):
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in schema.pop("$defs", {}).items():
+                comps.setdefault(name, sub)
+            comps[model.__name__] = schema
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi
 
 
 def __getattr__(name: str):

@@ -29,7 +29,11 @@ class ProgressReporter:
         if cur and cur.get("seconds") is None:
             cur["seconds"] = round(now - cur["started_at"], 4)
             cur["fraction"] = 1.0
-            self.telemetry.observe_stage(self.current, cur["seconds"])
+            self._observe(self.current, cur["seconds"])
+
+    def _observe(self, stage: str, seconds: float) -> None:
+        if stage != "done":  # the engine's end marker, not a stage
+            self.telemetry.observe_stage(stage, seconds)
 
     def __call__(self, stage: str, fraction: float) -> None:
         now = time.time()
@@ -42,7 +46,7 @@ class ProgressReporter:
         st["fraction"] = fraction
         if fraction >= 1.0 and st.get("seconds") is None:
             st["seconds"] = round(now - st["started_at"], 4)
-            self.telemetry.observe_stage(stage, st["seconds"])
+            self._observe(stage, st["seconds"])
         # Every call checks for cancellation; writes are throttled but stage changes always land.
         if self.store.status(self.job_id) != RUNNING:
             raise JobCanceled()
