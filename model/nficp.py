@@ -42,7 +42,7 @@ def nficp_loss(offsets: torch.Tensor) -> torch.Tensor:
 
 
 def nficp_refine(network: LVD16, points: np.ndarray, steps: int = 20, lr: float = 1e-4,
-                 num_queries: int = 2000, tune: str = "decoder", seed: int = 0) -> NFICPResult:
+                 num_queries: int = 500, tune: str = "decoder", seed: int = 0) -> NFICPResult:
     """Refine a copy of ``network`` on one scan (normalised points (N, 3)) by eq. 5-6."""
     net = copy.deepcopy(network)
     device = next(net.parameters()).device

@@ -149,3 +149,15 @@ def _save_state(path: Path, net, opt, rng, step: int, elapsed: float, cfg: Netwo
                 "torch_rng": torch.get_rng_state(), "step": step, "elapsed": elapsed,
                 "config": cfg.to_dict()}, tmp)
     tmp.replace(path)
+
+
+def export_checkpoint(run_dir: str | Path, path: str | Path, body_model: BodyModel | None = None) -> str:
+    """Write the shippable checkpoint from a run's ``last.pt`` (e.g. while the run is still going)."""
+    state = torch.load(Path(run_dir) / "last.pt", map_location="cpu", weights_only=False)
+    body_model = body_model or load_body_model()
+    template = build_template(body_model.v_template.numpy(), body_model.faces)
+    net = LVD16(NetworkConfig.from_dict(state["config"]), template.segments)
+    net.load_state_dict(state["net"])
+    meta = {"body_model": body_model.name, "body_model_fingerprint": body_model_fingerprint(body_model),
+            "steps": state["step"], "train_wall_s": round(state["elapsed"], 1)}
+    return save_checkpoint(path, net, template, meta)
