@@ -59,6 +59,9 @@ class Settings(BaseSettings):
     engine_load_timeout: float = Field(900.0, gt=0, description="Seconds a job waits for its process's engine.")
     heartbeat_seconds: float = Field(5.0, gt=0, description="How often a worker process says it is alive.")
 
+    serve_workers: int | None = Field(None, ge=0, description="Worker processes `nficp serve` runs beside "
+                                      "the API (0 = API only, where workers run elsewhere); unset: its argument.")
+
     log_level: str = Field("INFO", description="Logging level.")
 
     @model_validator(mode="after")

@@ -58,7 +58,11 @@ def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
 
 
 def serve_main(host: str = "127.0.0.1", port: int = 8000, workers: int = 1) -> int:
-    """API plus a worker on this machine; an embedded Redis unless one is configured."""
+    """API plus a worker on this machine; an embedded Redis unless one is configured.
+
+    ``workers`` is the concurrency of the bundled Celery worker (one engine per process);
+    ``NFICP_SERVE_WORKERS`` overrides it (0: run the API alone, as docker-compose does).
+    """
     import uvicorn
 
     from jobstore.embedded import EmbeddedRedis
@@ -73,9 +77,11 @@ def serve_main(host: str = "127.0.0.1", port: int = 8000, workers: int = 1) -> i
         settings = _settings()
         log.info("embedded Redis at %s (data in %s)", embedded.url, embedded.dir)
     os.environ["NFICP_DATA_DIR"] = str(settings.data_dir.resolve())  # one data dir for API and worker
+    n_workers = settings.serve_workers if settings.serve_workers is not None else workers
     worker = None
     try:
-        worker = _spawn_worker(workers)
+        if n_workers > 0:
+            worker = _spawn_worker(n_workers)
         uvicorn.run("service.main:app", host=host, port=int(port), log_level="warning",
                     timeout_graceful_shutdown=10)
         return 0

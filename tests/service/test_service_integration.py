@@ -118,7 +118,7 @@ def test_pairwise_from_jobs_and_from_uploads(live):
     done = getattr(live, "done_jobs", [])
     if len(done) < 2:
         pytest.skip("needs two finished jobs from the tests above")
-    r = live.client.post("/v1/correspondences", json={"job_a": done[0], "job_b": done[1]})
+    r = live.client.post("/v1/correspondences", json={"job_a": done[0], "job_b": done[1], "options": FAST})
     assert r.status_code == 202, r.text
     by_jobs = r.json()
     a, b = body_scan_bytes(3), body_scan_bytes(4)
