@@ -46,7 +46,8 @@ class Settings(BaseSettings):
     # --- workers -----------------------------------------------------------------------------------
     checkpoint: str | None = Field(None, description="Engine checkpoint; default: the one in the repository.")
     device: str = Field("auto", description="Worker device: auto, cpu or cuda.")
-    max_attempts: int = Field(3, ge=1, description="Deliveries of one job before it fails as too_many_attempts.")
+    max_attempts: int = Field(3, ge=1, description="Runs a job may start (a worker dying mid-run uses one) before it "
+                              "fails as too_many_attempts.")
     visibility_timeout: int = Field(3600, gt=0, description="Seconds before Redis re-delivers an unacked job "
                                     "(a worker died): must exceed the hard time limit.")
     unacked_restore_interval: int = Field(10, gt=0, description="Seconds between a worker's sweeps that "
