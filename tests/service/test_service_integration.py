@@ -189,3 +189,23 @@ def test_worker_sigkilled_mid_job_still_succeeds_with_a_new_worker(live):
     assert fin["attempts"] == 2  # the killed run, then the one that finished
     assert time.monotonic() - t_kill >= VISIBILITY * 0.5  # it came back through the broker's redelivery
     assert live.client.get(fin["links"]["mesh"]).status_code == 200
+
+
+def test_worker_side_bad_scan_and_unexpected_error_end_as_failed_jobs(live):
+    # Files that reach a worker without the API's check (or change on disk): the engine's ScanError code
+    # becomes the job's error; anything unexpected becomes internal_error; the worker carries on.
+    store = JobStore(live.redis(), live.prefix)
+    producer = make_producer(live.settings())
+    bad, missing = new_id(), new_id()
+    folder = live.data_dir / "jobs" / bad
+    folder.mkdir(parents=True)
+    (folder / "scan.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 5\nend_header\n1 2\n")
+    for jid in (bad, missing):
+        store.create(jid, "register", options=FAST, inputs=[{"slot": "scan", "file_type": "ply", "bytes": 1}])
+        producer.send_task(REGISTER_TASK, args=[jid], task_id=jid, queue=live.prefix)
+    a = wait_status(live.client.get, bad, {"succeeded", "failed"}, timeout_s=120)
+    b = wait_status(live.client.get, missing, {"succeeded", "failed"}, timeout_s=120)
+    assert a["status"] == "failed" and a["error"]["code"] in ("unparsable", "too_few_points", "empty"), a
+    assert b["status"] == "failed" and b["error"]["code"] == "internal_error", b
+    assert live.worker.alive()
+    assert live.client.get("/readyz").status_code == 200
