@@ -7,6 +7,8 @@ Layout, all under ``<prefix>:``:
 - ``idem:<scope>:<key>``   string: Idempotency-Key -> job or batch id
 - ``batch:<id>``           hash: a batch (created_at, job ids in order)
 - ``lease:<id>``           string with TTL: which worker delivery is running a job right now
+- ``outbox``               sorted set: jobs whose record exists but whose message is not known to be
+                           sent yet (by time); an API that died in between leaves them for a sweep
 
 Status changes go through one Lua script so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
@@ -164,8 +166,17 @@ class JobStore:
         pipe = self.r.pipeline(transaction=True)
         pipe.hset(self.k("job", job_id), mapping=_encode(fields))
         pipe.sadd(self.k("status", QUEUED), job_id)
+        pipe.zadd(self.k("outbox"), {job_id: now})
         pipe.execute()
         return self.get(job_id)  # type: ignore[return-value]
+
+    # --- outbox: record written, message maybe not sent --------------------------------------------
+    def outbox_done(self, job_id: str) -> None:
+        self.r.zrem(self.k("outbox"), job_id)
+
+    def outbox_stale(self, older_than_s: float, limit: int = 500) -> list[str]:
+        return list(self.r.zrangebyscore(self.k("outbox"), "-inf", time.time() - older_than_s, start=0,
+                                         num=limit))
 
     def get(self, job_id: str) -> Job | None:
         if not valid_id(job_id):
@@ -192,6 +203,7 @@ class JobStore:
         status = self.status(job_id)
         pipe = self.r.pipeline(transaction=True)
         pipe.delete(self.k("job", job_id))
+        pipe.zrem(self.k("outbox"), job_id)
         if status:
             pipe.srem(self.k("status", status), job_id)
         pipe.execute()

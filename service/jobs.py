@@ -50,6 +50,22 @@ def _enqueue(state: ServiceState, job: Job) -> None:
     task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
     # Task id = job id, so the broker's message and our record name the same thing.
     state.producer.send_task(task, args=[job.id], task_id=job.id, queue=state.settings.queue)
+    state.store.outbox_done(job.id)
+
+
+def sweep_outbox(state: ServiceState, older_than_s: float = 60.0) -> list[str]:
+    """Send the message of every job whose record was written but whose API process died before it
+    could say the message was sent. A duplicate message is harmless: tasks are idempotent."""
+    sent = []
+    for job_id in state.store.outbox_stale(older_than_s):
+        job = state.store.get(job_id)
+        if job is not None and job.status == QUEUED:
+            _enqueue(state, job)
+            sent.append(job_id)
+            log.warning("re-sent the message of a job left unsent", extra={"job_id": job_id})
+        else:
+            state.store.outbox_done(job_id)
+    return sent
 
 
 def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:

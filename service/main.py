@@ -6,6 +6,8 @@ are sent to workers by task name.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import time
 
@@ -30,8 +32,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     configure_logging(settings.log_level)
     import model.scan_io  # noqa: F401  (the upload validator: load it now, not on the first upload)
-    app = FastAPI(title="nficp registration service", version="1.0.0", description=DESCRIPTION)
     state = ServiceState.build(settings)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app):
+        task = asyncio.create_task(_outbox_sweeper(state))
+        try:
+            yield
+        finally:
+            task.cancel()
+
+    app = FastAPI(title="nficp registration service", version="1.0.0", description=DESCRIPTION,
+                  lifespan=lifespan)
     app.state.svc = state
     app.state.metrics_registry, submit_hist = build_registry(state)
     errors.install(app)
@@ -56,6 +68,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(r)
     _document_form_schemas(app)
     return app
+
+
+async def _outbox_sweeper(state: ServiceState, every_s: float = 30.0) -> None:
+    """Jobs recorded by an API process that died before sending their message get it sent here."""
+    from starlette.concurrency import run_in_threadpool
+
+    from .jobs import sweep_outbox
+
+    while True:
+        try:
+            await run_in_threadpool(sweep_outbox, state)
+        except Exception:  # the broker may be down; try again next round
+            log.warning("outbox sweep failed", exc_info=True)
+        await asyncio.sleep(every_s)
 
 
 def _document_form_schemas(app: FastAPI) -> None:

@@ -322,3 +322,20 @@ def test_broker_down_is_a_json_503_not_a_500(make_client):
     assert r.status_code == 503 and error_of(r)["code"] == "broker_unavailable"
     r = submit(client)
     assert r.status_code == 503 and error_of(r)["code"] == "broker_unavailable"
+
+
+def test_a_job_whose_message_was_never_sent_is_sent_by_the_sweep(client, env):
+    from jobstore import new_id
+    from service.jobs import sweep_outbox
+
+    state = client.app.state.svc
+    job = submit(client).json()
+    assert state.store.outbox_stale(0) == []  # sent: not in the outbox
+    # an API process that died between writing the record and sending the message
+    orphan = new_id()
+    state.store.create(orphan, "register", options={}, inputs=[{"slot": "scan", "file_type": "ply", "bytes": 1}])
+    assert queue_depth(env.redis(), env.settings()) == 1
+    assert sweep_outbox(state, older_than_s=60) == []  # too recent: maybe still being sent
+    assert sweep_outbox(state, older_than_s=0) == [orphan]
+    assert queue_depth(env.redis(), env.settings()) == 2
+    assert sweep_outbox(state, older_than_s=0) == [] and job["id"] != orphan
