@@ -24,7 +24,7 @@ pytestmark = [needs_pipeline, pytest.mark.timeout(600)]
 FAST = {"refinement": "none", "nficp_steps": 2}
 # The broker re-delivers an unacked job after VISIBILITY s: short, so the worker-kill test is quick;
 # time limits sit below it as in production.
-VISIBILITY = int(os.environ.get("NFICP_TEST_VISIBILITY", "40"))
+VISIBILITY = int(os.environ.get("NFICP_TEST_VISIBILITY", "60"))
 
 
 @pytest.fixture(scope="module")
