@@ -1,0 +1,615 @@
+"""Body-model fitting (steps 5 of DESIGN.md "The method"): fit to the 690 points, Chamfer refinement, SMPL+D.
+
+All functions work in the metric frame of the body model (metres, Y up) and run on the device of their point
+inputs (CPU or CUDA); the body model's arrays are copied there as needed. Stages:
+
+``initial_alignment``  Umeyama (rotation + translation + scale) of the mean rest body's template points onto the
+                       690 predicted points, then yaw hypotheses (k x 90 deg about the body's own up axis and about
+                       +Y), each polished by a short global-only optimisation; the best one wins.
+``fit_to_points``      L1 (per-point Euclidean) between the model's template vertices and the 690 points
+                       + pose prior + |betas|^2; global parameters first, then all of them (Adam). Only the 690
+                       template vertices are skinned (``Skinner`` on a vertex subset), so it is fast on a CPU.
+``refine_chamfer``     robust (Geman-McClure) Chamfer between the model's surface vertices and the scan, in both
+                       directions, scan-to-model only (partial scans) or model-to-scan only (clutter), with the
+                       same prior and shape regulariser; nearest neighbours by cKDTree on detached points (or
+                       chunked ``cdist`` on CUDA), recomputed every few iterations.
+``refine_detail``      SMPL+D: free per-vertex displacements on the posed mesh fitted to the scan in both
+                       directions, regularised by a mesh Laplacian (uniform or cotangent) of the displacements.
+
+Energies and weights are in ``FIT_WEIGHTS``, ``CHAMFER_WEIGHTS`` and the keyword arguments; docs/FITTING.md
+reports what they give.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from smplx.lbs import batch_rigid_transform, batch_rodrigues
+
+from model.body_model import NUM_BODY_POSE, BodyModel
+from model.pose_prior import PosePrior
+from model.template import main_component
+
+__all__ = [
+    "BodyParams",
+    "Skinner",
+    "FIT_WEIGHTS",
+    "CHAMFER_WEIGHTS",
+    "posed_vertices",
+    "umeyama",
+    "initial_alignment",
+    "fit_to_points",
+    "refine_chamfer",
+    "refine_detail",
+    "mesh_laplacian",
+]
+
+Direction = Literal["both", "scan_to_model", "model_to_scan"]
+
+#: Weights of the fit to the 690 points: data term is the mean point distance in metres.
+FIT_WEIGHTS: dict[str, float] = {"prior": 1e-5, "betas": 1e-6, "scale": 0.1}
+#: Weights of the Chamfer refinement: data terms are mean Geman-McClure distances (m^2 scale).
+CHAMFER_WEIGHTS: dict[str, float] = {"prior": 2e-7, "betas": 2e-8, "scale": 2e-6}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Parameters
+
+
+@dataclass
+class BodyParams:
+    """SMPL-layout parameters of one body: betas (1, 10), body_pose (1, 69), global_orient (1, 3) axis-angle,
+    transl (1, 3) metres, scale (1, 1) uniform factor about the origin applied before ``transl``."""
+
+    betas: torch.Tensor
+    body_pose: torch.Tensor
+    global_orient: torch.Tensor
+    transl: torch.Tensor
+    scale: torch.Tensor
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """Flat lists (JSON-ready): {"betas": [10 floats], "body_pose": [69], ...}."""
+        return {f.name: getattr(self, f.name).detach().cpu().reshape(-1).tolist() for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict, device=None) -> "BodyParams":
+        """Inverse of ``to_dict`` (also accepts nested lists or arrays)."""
+        return cls(**{f.name: torch.as_tensor(np.asarray(data[f.name], np.float32).reshape(1, -1), device=device)
+                      for f in fields(cls)})
+
+    def detach(self) -> "BodyParams":
+        """A detached copy (clones, no grad)."""
+        return BodyParams(**{f.name: getattr(self, f.name).detach().clone() for f in fields(self)})
+
+    def to(self, device) -> "BodyParams":
+        return BodyParams(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def as_kwargs(self) -> dict[str, torch.Tensor]:
+        """{"betas": ..., ...}, for ``BodyModel.forward(**params.as_kwargs())``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @property
+    def device(self) -> torch.device:
+        return self.betas.device
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Skinning of a vertex subset
+
+
+class Skinner(torch.nn.Module):
+    """Linear blend skinning of a subset of a ``BodyModel``'s vertices, identical to ``BodyModel.forward``.
+
+    The joints come from the full mesh through a precomputed regressor of the shape space
+    (``J = J_regressor @ (v_template + shapedirs betas)`` expanded once), so only the rows of the chosen vertices
+    are skinned. ``indices`` (K,) vertex ids or None for all vertices.
+    """
+
+    def __init__(self, body_model: BodyModel, indices: np.ndarray | torch.Tensor | None = None, device=None):
+        super().__init__()
+        smpl = body_model.smpl
+        dev = torch.device(device) if device is not None else smpl.v_template.device
+        vt, sd = smpl.v_template.detach().cpu(), smpl.shapedirs.detach().cpu()
+        jr, w = smpl.J_regressor.detach().cpu(), smpl.lbs_weights.detach().cpu()
+        num_v = vt.shape[0]
+        idx = torch.arange(num_v) if indices is None else torch.as_tensor(np.asarray(indices), dtype=torch.long)
+        self.num_betas = sd.shape[-1]
+        self.register_buffer("v_template", vt[idx].to(dev))  # (K, 3)
+        self.register_buffer("shapedirs", sd[idx].to(dev))  # (K, 3, L)
+        self.register_buffer("weights", w[idx].to(dev))  # (K, 24)
+        self.register_buffer("j_template", (jr @ vt).to(dev))  # (24, 3)
+        self.register_buffer("j_dirs", torch.einsum("jv,vcl->jcl", jr, sd).to(dev))  # (24, 3, L)
+        self.register_buffer("parents", smpl.parents.detach().cpu().to(dev))
+        pd = smpl.posedirs.detach().cpu()  # (207, V*3)
+        if torch.count_nonzero(pd) > 0:
+            pd = pd.view(pd.shape[0], num_v, 3)[:, idx].reshape(pd.shape[0], -1)
+            self.register_buffer("posedirs", pd.to(dev))
+        else:
+            self.posedirs = None  # the Anny-built model has no pose correctives
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.v_template.shape[0])
+
+    def forward(self, betas: torch.Tensor, body_pose: torch.Tensor, global_orient: torch.Tensor,
+                transl: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """betas (B, L), body_pose (B, 69), global_orient (B, 3), transl (B, 3), scale (B, 1)
+        -> vertices (B, K, 3), joints (B, 24, 3)."""
+        b = betas.shape[0]
+        v = self.v_template + torch.einsum("bl,kcl->bkc", betas, self.shapedirs)
+        joints = self.j_template + torch.einsum("bl,jcl->bjc", betas, self.j_dirs)
+        rot = batch_rodrigues(torch.cat([global_orient, body_pose], 1).reshape(-1, 3)).view(b, -1, 3, 3)
+        if self.posedirs is not None:
+            eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+            v = v + ((rot[:, 1:] - eye).reshape(b, -1) @ self.posedirs).view(b, -1, 3)
+        j_posed, rel = batch_rigid_transform(rot, joints, self.parents, dtype=v.dtype)
+        t = torch.einsum("kj,bjc->bkc", self.weights, rel[:, :, :3, :].reshape(b, -1, 12)).view(b, -1, 3, 4)
+        verts = torch.einsum("bkmn,bkn->bkm", t[..., :3], v) + t[..., 3]
+        s = scale[:, None]
+        return verts * s + transl[:, None], j_posed * s + transl[:, None]
+
+
+def posed_vertices(body_model: BodyModel, params: BodyParams) -> torch.Tensor:
+    """(V, 3) vertices of the full mesh for ``params``, on the params' device, no grad."""
+    with torch.no_grad():
+        verts, _ = Skinner(body_model, device=params.device)(**params.as_kwargs())
+    return verts[0]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Small helpers
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R (3, 3), t (3,)) minimising sum |s R src_i + t - dst_i|^2 for src, dst (N, 3)."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2, 2] = -1
+    rot = u @ d @ vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(sig) @ d) / var_s)
+    return s, rot, mu_d - s * rot @ mu_s
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _robust_l1(diff: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Per-point Euclidean norm of diff (..., 3), smoothed at 0."""
+    return torch.sqrt((diff ** 2).sum(-1) + eps ** 2)
+
+
+def _geman_mcclure(sq_dist: torch.Tensor, sigma: float) -> torch.Tensor:
+    """rho(d) = sigma^2 d^2 / (d^2 + sigma^2): ~d^2 near 0, saturates at sigma^2 (outliers stop pulling)."""
+    s2 = sigma * sigma
+    return s2 * sq_dist / (sq_dist + s2)
+
+
+def _nearest(query: torch.Tensor, ref: torch.Tensor, tree: cKDTree | None = None,
+             chunk: int = 4096) -> torch.Tensor:
+    """(Q,) index of the nearest row of ref (R, 3) for each row of query (Q, 3), on query's device (no grad).
+
+    CPU: cKDTree (``tree`` may be a prebuilt tree of ``ref``); CUDA: chunked ``torch.cdist``.
+    """
+    q = query.detach()
+    if q.is_cuda:
+        r = ref.detach()
+        out = [torch.cdist(q[i:i + chunk], r).argmin(1) for i in range(0, len(q), chunk)]
+        return torch.cat(out)
+    if tree is None:
+        tree = cKDTree(ref.detach().cpu().numpy())
+    _, idx = tree.query(q.cpu().numpy(), k=1)
+    return torch.as_tensor(idx, dtype=torch.long, device=query.device)
+
+
+class _Free(torch.nn.Module):
+    """Optimisable copies of BodyParams (log-scale inside), batch B."""
+
+    def __init__(self, params: BodyParams):
+        super().__init__()
+        self.betas = torch.nn.Parameter(params.betas.detach().clone())
+        self.body_pose = torch.nn.Parameter(params.body_pose.detach().clone())
+        self.global_orient = torch.nn.Parameter(params.global_orient.detach().clone())
+        self.transl = torch.nn.Parameter(params.transl.detach().clone())
+        self.log_scale = torch.nn.Parameter(params.scale.detach().clamp_min(1e-6).log())
+
+    def kwargs(self) -> dict[str, torch.Tensor]:
+        return {"betas": self.betas, "body_pose": self.body_pose, "global_orient": self.global_orient,
+                "transl": self.transl, "scale": self.log_scale.exp()}
+
+    def params(self, i: int = 0) -> BodyParams:
+        kw = self.kwargs()
+        return BodyParams(**{k: v[i:i + 1].detach().clone() for k, v in kw.items()})
+
+    def global_params(self) -> list[torch.nn.Parameter]:
+        return [self.global_orient, self.transl, self.log_scale]
+
+    def groups(self, betas_lr_mult: float) -> list[dict]:
+        """Adam parameter groups; betas (range ~ +-5) move ``betas_lr_mult`` times faster than the rest."""
+        return [{"params": [self.betas], "mult": betas_lr_mult},
+                {"params": [self.body_pose, self.global_orient, self.transl, self.log_scale], "mult": 1.0}]
+
+
+def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    for g in opt.param_groups:
+        g["lr"] = lr * g.get("mult", 1.0)
+
+
+def _lr_at(step: int, total: int, lr: float, final_frac: float = 0.1) -> float:
+    """Cosine decay from lr to final_frac * lr."""
+    t = step / max(total - 1, 1)
+    return lr * (final_frac + (1 - final_frac) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Stage 5a: fit to the 690 points
+
+
+def _batch_params(betas, pose, orient, transl, scale) -> BodyParams:
+    return BodyParams(betas=betas, body_pose=pose, global_orient=orient, transl=transl, scale=scale)
+
+
+def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
+                      iters: int = 40, lr: float = 0.03, return_all: bool = False):
+    """Global orientation, translation and scale of the mean rest body for the 690 points (690, 3).
+
+    Umeyama of the rest-pose template points onto ``points`` gives a first similarity (any yaw, even upside
+    down). A posed body (sitting, bending) can make it face backwards, so 8 hypotheses are polished by ``iters``
+    Adam steps on the L1 data term with betas and pose held at zero: the Umeyama rotation spun by k x 90 deg about
+    the body's own up axis, and pure rotations by k x 90 deg about +Y (upright bodies) at the Umeyama scale.
+    Returns the best as ``BodyParams`` (betas and pose zero) on ``points``' device; with ``return_all`` also
+    the (8,) final losses of the hypotheses.
+    """
+    device = points.device
+    pts = points.detach().to(torch.float32)
+    skin = Skinner(body_model, template_indices, device=device)
+    rest = skin.v_template.cpu().numpy().astype(np.float64)  # rest pose, mean shape: LBS is the identity
+    dst = pts.cpu().numpy().astype(np.float64)
+    s, rot, _ = umeyama(rest, dst)
+    hyps = [rot @ _rot_y(k * math.pi / 2) for k in range(4)] + [_rot_y(k * math.pi / 2) for k in range(4)]
+    j0 = skin.j_template[0].cpu().numpy().astype(np.float64)
+    orient, transl = [], []
+    for r in hyps:
+        t = dst.mean(0) - s * r @ rest.mean(0)
+        # BodyModel rotates about the root joint J0, then scales about the origin, then translates.
+        transl.append(t + s * (r @ j0 - j0))
+        orient.append(Rotation.from_matrix(r).as_rotvec())
+    h = len(hyps)
+    start = _batch_params(torch.zeros(h, skin.num_betas, device=device), torch.zeros(h, NUM_BODY_POSE, device=device),
+                          torch.as_tensor(np.array(orient), dtype=torch.float32, device=device),
+                          torch.as_tensor(np.array(transl), dtype=torch.float32, device=device),
+                          torch.full((h, 1), s, dtype=torch.float32, device=device))
+    free = _Free(start)
+    opt = torch.optim.Adam(free.global_params(), lr=lr)
+    losses = None
+    for step in range(iters + 1):
+        verts, _ = skin(**free.kwargs())
+        per_hyp = _robust_l1(verts - pts[None]).mean(1)
+        losses = per_hyp.detach()
+        if step == iters:
+            break
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, iters, lr)
+        opt.zero_grad(set_to_none=True)
+        per_hyp.sum().backward()
+        opt.step()
+    best = int(torch.argmin(losses))
+    out = free.params(best)
+    return (out, losses.cpu().numpy()) if return_all else out
+
+
+def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float, w_scale: float,
+                 irls: int = 3, delta: float = 0.005) -> None:
+    """Closed-form (IRLS for the L1 data term) update of scale, betas and transl for the current pose, in place.
+
+    For a fixed pose and orientation the model's vertices are affine in betas, so the output
+    ``s (v0 + D betas) + t = s v0 + D c + t`` is linear in (s, c = s betas, t): a 14-unknown weighted least
+    squares with ridge terms standing in for the regularisers. This is the direction plain gradient steps crawl
+    along (size is shared between scale and betas), so a few solves during the fit save hundreds of steps.
+    """
+    with torch.no_grad():
+        nb = skin.num_betas
+        dev = pts.device
+        basis = torch.cat([torch.zeros(1, nb, device=dev), torch.eye(nb, device=dev)])  # (1 + L, L)
+        rep = lambda x: x.detach().expand(nb + 1, -1)
+        verts, _ = skin(basis, rep(free.body_pose), rep(free.global_orient), torch.zeros(nb + 1, 3, device=dev),
+                        torch.ones(nb + 1, 1, device=dev))
+        v0 = verts[0].double()  # (K, 3)
+        dirs = (verts[1:] - verts[:1]).double().permute(1, 2, 0)  # (K, 3, L)
+        k = v0.shape[0]
+        eye = torch.eye(3, dtype=torch.float64, device=dev).expand(k, 3, 3)
+        a = torch.cat([v0[..., None], dirs, eye], dim=2).reshape(3 * k, nb + 4)  # unknowns (s, c, t)
+        b = pts.double().reshape(-1)
+        s_prev = float(free.log_scale.exp())
+        # ridge rows: sqrt(w) (s - 1), sqrt(w) c (~ s betas), scaled to the mean-distance data term
+        reg = torch.zeros(nb + 1, nb + 4, dtype=torch.float64, device=dev)
+        reg[0, 0] = math.sqrt(w_scale)
+        reg[1:, 1:nb + 1] = math.sqrt(w_betas) * torch.eye(nb, dtype=torch.float64, device=dev)
+        reg_b = torch.zeros(nb + 1, dtype=torch.float64, device=dev)
+        reg_b[0] = math.sqrt(w_scale)
+        wts = torch.ones(k, dtype=torch.float64, device=dev)
+        x = None
+        for _ in range(irls):
+            # weighted LS of sum_i w_i |r_i|^2 / (2 delta K) approximates the mean L1 term
+            sw = (wts / (k * delta)).sqrt().repeat_interleave(3)
+            lhs = torch.cat([a * sw[:, None], reg])
+            rhs = torch.cat([b * sw, reg_b])
+            x = torch.linalg.lstsq(lhs, rhs[:, None]).solution[:, 0]
+            res = (a @ x - b).view(k, 3).norm(dim=1)
+            wts = delta / torch.clamp(res, min=delta)
+        s_new = float(x[0])
+        if not (0.2 < s_new < 5.0) or not math.isfinite(s_new):
+            return  # degenerate (e.g. collapsed points): keep the gradient-based estimate
+        free.log_scale.fill_(math.log(s_new))
+        free.betas.copy_((x[1:nb + 1] / s_new).float()[None])
+        free.transl.copy_(x[nb + 1:].float()[None])
+        del s_prev
+
+
+def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor, prior: PosePrior,
+                  iters: int = 400, weights: dict[str, float] | None = None, lr: float = 0.03,
+                  init: BodyParams | None = None, global_iters: int = 40,
+                  betas_lr_mult: float = 5.0, lbfgs_iters: int = 0,
+                  smooth: float = 1e-6, shape_solves: tuple[float, ...] = (0.3, 0.6)) -> tuple[BodyParams, dict]:
+    """Fit the body model to the 690 predicted template points (690, 3), metres.
+
+    Energy: mean_i |v_i(theta) - p_i|_2  +  w_prior * prior(body_pose)  +  w_betas * |betas|^2, with v_i the
+    model's template vertices (``template_indices``) and ``weights`` overriding ``FIT_WEIGHTS``. Starts from
+    ``initial_alignment`` (or ``init``), then Adam on all parameters for ``iters`` steps (cosine lr decay from
+    ``lr``); the prior weight starts 10x higher and decays to its value over the first half (coarse to fine).
+    Returns (params on ``points``' device, info) with info keys: "loss", "data" (final mean point distance, m),
+    "prior", "seconds", "hypothesis_losses".
+    """
+    t0 = time.perf_counter()
+    w = {**FIT_WEIGHTS, **(weights or {})}
+    device = points.device
+    pts = points.detach().to(torch.float32)
+    hyp_losses = None
+    if init is None:
+        init, hyp_losses = initial_alignment(body_model, template_indices, pts, iters=global_iters, return_all=True)
+    skin = Skinner(body_model, template_indices, device=device)
+    prior = prior.to(device)
+    free = _Free(init.to(device))
+    terms: dict[str, torch.Tensor] = {}
+
+    def energy(anneal: float) -> torch.Tensor:
+        kw = free.kwargs()
+        verts, _ = skin(**kw)
+        terms["data"] = _robust_l1(verts[0] - pts, eps=smooth).mean()
+        terms["prior"] = prior(kw["body_pose"])[0]
+        return (terms["data"] + anneal * w["prior"] * terms["prior"] + w["betas"] * (kw["betas"] ** 2).sum()
+                + w["scale"] * (free.log_scale ** 2).sum())
+
+    loss = torch.zeros(())
+    opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
+    solve_steps = {int(f * iters) for f in shape_solves}
+    for step in range(iters):
+        if step in solve_steps:
+            _solve_shape(skin, free, pts, w["betas"], w["scale"])
+        _set_lr(opt, _lr_at(step, iters, lr))
+        loss = energy(1.0 + 9.0 * max(0.0, 1.0 - step / (0.5 * iters)))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    if lbfgs_iters > 0:
+        lbfgs = torch.optim.LBFGS(free.parameters(), lr=1.0, max_iter=lbfgs_iters, history_size=20,
+                                  line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure():
+            lbfgs.zero_grad(set_to_none=True)
+            e = energy(1.0)
+            e.backward()
+            return e
+
+        loss = lbfgs.step(closure)
+    prior_e = terms.get("prior", torch.zeros(()))
+    params = free.params()
+    with torch.no_grad():
+        verts, _ = skin(**params.as_kwargs())
+        final = float(_robust_l1(verts[0] - pts).mean())
+    info = {"loss": float(loss.detach()), "data": final, "prior": float(prior_e.detach()), "seconds": time.perf_counter() - t0,
+            "hypothesis_losses": None if hyp_losses is None else hyp_losses.tolist()}
+    return params, info
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Stage 5b: Chamfer refinement
+
+
+def _surface_indices(body_model: BodyModel) -> np.ndarray:
+    """Vertex ids of the main connected component (drops eyes and loose parts the scan cannot see)."""
+    return main_component(body_model.faces, body_model.num_vertices)
+
+
+def _chamfer_terms(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s2m: torch.Tensor | None,
+                   nn_m2s: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean robust distances (scan->model, model->scan) for fixed nearest-neighbour indices; zeros if unused."""
+    zero = verts.new_zeros(())
+    s2m = m2s = zero
+    if direction in ("both", "scan_to_model"):
+        s2m = _geman_mcclure(((scan - verts[nn_s2m]) ** 2).sum(-1), sigma).mean()
+    if direction in ("both", "model_to_scan"):
+        m2s = _geman_mcclure(((verts - scan[nn_m2s]) ** 2).sum(-1), sigma).mean()
+    return s2m, m2s
+
+
+def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor,
+                   direction: Direction = "both", prior: PosePrior | None = None, iters: int = 100,
+                   lr: float = 0.01, sigma: tuple[float, float] = (0.05, 0.015), nn_every: int = 2,
+                   weights: dict[str, float] | None = None, max_scan_points: int | None = 20000,
+                   seed: int = 0, betas_lr_mult: float = 5.0) -> tuple[BodyParams, dict]:
+    """Chamfer refinement of all parameters against a scan (N, 3), metres.
+
+    Energy: GM(scan->model) + GM(model->scan) (or one of them, ``direction``) over the model's surface vertices
+    (main component), with GM the Geman-McClure distance whose scale anneals from ``sigma[0]`` to ``sigma[1]``
+    (metres), + w_prior * prior(body_pose) + w_betas * |betas|^2 (``CHAMFER_WEIGHTS`` overridden by
+    ``weights``). "both" suits full scans, "scan_to_model" partial scans (hidden body parts are not pulled),
+    "model_to_scan" scans with clutter (points far from the body are never matched). Nearest neighbours are
+    recomputed every ``nn_every`` Adam steps on detached points; scans above ``max_scan_points`` are randomly
+    subsampled (``seed``). Returns (params on the scan's device, info) with "s2m"/"m2s" (mean nearest
+    distances, m, before and after), "seconds".
+    """
+    if direction not in ("both", "scan_to_model", "model_to_scan"):
+        raise ValueError(f"direction must be 'both', 'scan_to_model' or 'model_to_scan', got {direction!r}")
+    t0 = time.perf_counter()
+    w = {**CHAMFER_WEIGHTS, **(weights or {})}
+    device = scan_points.device
+    scan = scan_points.detach().to(torch.float32)
+    if max_scan_points is not None and len(scan) > max_scan_points:
+        g = torch.Generator().manual_seed(seed)
+        scan = scan[torch.randperm(len(scan), generator=g)[:max_scan_points].to(device)]
+    skin = Skinner(body_model, _surface_indices(body_model), device=device)
+    scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
+    prior = prior.to(device) if prior is not None else None
+    free = _Free(params.to(device))
+    opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
+
+    def distances(verts: torch.Tensor) -> dict[str, float]:
+        with torch.no_grad():
+            a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
+            b = (verts - scan[_nearest(verts, scan, scan_tree)]).norm(dim=-1).mean()
+        return {"s2m": float(a), "m2s": float(b)}
+
+    with torch.no_grad():
+        before = distances(skin(**free.kwargs())[0][0])
+    nn_s2m = nn_m2s = None
+    loss = torch.zeros(())
+    for step in range(iters):
+        frac = step / max(iters - 1, 1)
+        sig = sigma[0] * (sigma[1] / sigma[0]) ** min(1.0, 2 * frac)  # geometric anneal over the first half
+        _set_lr(opt, _lr_at(step, iters, lr))
+        kw = free.kwargs()
+        verts = skin(**kw)[0][0]
+        if step % nn_every == 0:
+            if direction in ("both", "scan_to_model"):
+                nn_s2m = _nearest(scan, verts)
+            if direction in ("both", "model_to_scan"):
+                nn_m2s = _nearest(verts, scan, scan_tree)
+        s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sig)
+        loss = s2m + m2s + w["betas"] * (kw["betas"] ** 2).sum() + w["scale"] * (free.log_scale ** 2).sum()
+        if prior is not None:
+            loss = loss + w["prior"] * prior(kw["body_pose"])[0]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    out = free.params()
+    with torch.no_grad():
+        after = distances(skin(**out.as_kwargs())[0][0])
+    info = {"loss": float(loss.detach()), "before": before, "after": after, "seconds": time.perf_counter() - t0,
+            "num_scan_points": int(len(scan)), "num_model_vertices": skin.num_vertices}
+    return out, info
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Stage 5c: SMPL+D
+
+
+def mesh_laplacian(faces: np.ndarray, num_vertices: int, vertices: np.ndarray | None = None,
+                   kind: Literal["uniform", "cotangent"] = "uniform") -> sp.csr_matrix:
+    """(V, V) Laplacian L = I - W with rows of W summing to 1 (uniform: 1/degree; cotangent: normalised,
+    clamped-positive cotangent weights on ``vertices`` (V, 3)). Isolated vertices get a zero row."""
+    faces = np.asarray(faces, np.int64)
+    if kind == "uniform":
+        i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
+        j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
+        adj = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(num_vertices,) * 2).tocsr()
+        adj.data[:] = 1.0
+    elif kind == "cotangent":
+        if vertices is None:
+            raise ValueError("the cotangent Laplacian needs vertices")
+        v = np.asarray(vertices, np.float64)
+        rows, cols, vals = [], [], []
+        for k in range(3):
+            a, b, c = faces[:, k], faces[:, (k + 1) % 3], faces[:, (k + 2) % 3]
+            u, w = v[b] - v[a], v[c] - v[a]  # angle at a is opposite edge (b, c)
+            cot = (u * w).sum(1) / np.maximum(np.linalg.norm(np.cross(u, w), axis=1), 1e-12)
+            cot = np.clip(cot, 1e-3, 1e3) * 0.5
+            rows += [b, c]
+            cols += [c, b]
+            vals += [cot, cot]
+        adj = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(num_vertices,) * 2).tocsr()
+    else:
+        raise ValueError(f"unknown Laplacian kind {kind!r}")
+    deg = np.asarray(adj.sum(1)).ravel()
+    inv = np.where(deg > 0, 1.0 / np.maximum(deg, 1e-12), 0.0)
+    lap = sp.diags((deg > 0).astype(np.float64)) - sp.diags(inv) @ adj
+    return lap.tocsr()
+
+
+def _torch_sparse(mat: sp.csr_matrix, device) -> torch.Tensor:
+    coo = mat.tocoo()
+    idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.long)
+    return torch.sparse_coo_tensor(idx, torch.as_tensor(coo.data, dtype=torch.float32), coo.shape,
+                                   device=device).coalesce()
+
+
+def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor, iters: int = 150,
+                  laplacian_weight: float = 10.0, lr: float = 2e-3, sigma: float = 0.03, nn_every: int = 2,
+                  direction: Direction = "both", laplacian: Literal["uniform", "cotangent"] = "uniform",
+                  max_scan_points: int | None = 20000, seed: int = 0,
+                  return_info: bool = False):
+    """SMPL+D: free displacements D (V, 3) added to the posed vertices so the surface follows the scan (N, 3).
+
+    Energy: GM(scan -> posed + D) + GM(posed + D -> scan) (Geman-McClure, scale ``sigma`` metres; ``direction``
+    as in ``refine_chamfer``) + laplacian_weight * mean_v |(L D)_v|^2 with L the uniform (or cotangent) mesh
+    Laplacian, Adam for ``iters`` steps on D only. Returns D (V, 3) on the scan's device, detached; with
+    ``return_info`` also a dict ("s2m"/"m2s" before/after, "seconds").
+    """
+    t0 = time.perf_counter()
+    device = scan_points.device
+    scan = scan_points.detach().to(torch.float32)
+    if max_scan_points is not None and len(scan) > max_scan_points:
+        g = torch.Generator().manual_seed(seed)
+        scan = scan[torch.randperm(len(scan), generator=g)[:max_scan_points].to(device)]
+    base = posed_vertices(body_model, params.to(device))  # (V, 3)
+    surface = torch.as_tensor(_surface_indices(body_model), dtype=torch.long, device=device)
+    rest = body_model.v_template.detach().cpu().numpy()
+    lap = _torch_sparse(mesh_laplacian(body_model.faces, body_model.num_vertices, rest, laplacian), device)
+    scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
+    disp = torch.zeros_like(base, requires_grad=True)
+    opt = torch.optim.Adam([disp], lr=lr)
+
+    def distances(verts: torch.Tensor) -> dict[str, float]:
+        with torch.no_grad():
+            a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
+            b = (verts - scan[_nearest(verts, scan, scan_tree)]).norm(dim=-1).mean()
+        return {"s2m": float(a), "m2s": float(b)}
+
+    before = distances(base[surface])
+    nn_s2m = nn_m2s = None
+    for step in range(iters):
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, iters, lr)
+        verts = (base + disp)[surface]
+        if step % nn_every == 0:
+            if direction in ("both", "scan_to_model"):
+                nn_s2m = _nearest(scan, verts)
+            if direction in ("both", "model_to_scan"):
+                nn_m2s = _nearest(verts, scan, scan_tree)
+        s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sigma)
+        smooth = (torch.sparse.mm(lap, disp) ** 2).sum(-1).mean()
+        loss = (s2m + m2s) / sigma ** 2 + laplacian_weight * smooth / sigma ** 2
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    out = disp.detach()
+    if not return_info:
+        return out
+    after = distances((base + out)[surface])
+    return out, {"before": before, "after": after, "seconds": time.perf_counter() - t0}
