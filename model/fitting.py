@@ -22,6 +22,7 @@ reports what they give.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, fields
@@ -208,13 +209,16 @@ def _nearest(query: torch.Tensor, ref: torch.Tensor, tree: cKDTree | None = None
     """
     q = query.detach()
     if q.is_cuda:
-        r = ref.detach()
-        out = [torch.cdist(q[i:i + chunk], r).argmin(1) for i in range(0, len(q), chunk)]
-        return torch.cat(out)
+        return _nearest_cdist(q, ref.detach(), chunk)
     if tree is None:
         tree = cKDTree(ref.detach().cpu().numpy())
     _, idx = tree.query(q.cpu().numpy(), k=1)
     return torch.as_tensor(idx, dtype=torch.long, device=query.device)
+
+
+def _nearest_cdist(query: torch.Tensor, ref: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """(Q,) nearest-row indices by brute force in chunks of ``chunk`` queries (the GPU path of ``_nearest``)."""
+    return torch.cat([torch.cdist(query[i:i + chunk], ref).argmin(1) for i in range(0, len(query), chunk)])
 
 
 class _Free(torch.nn.Module):
@@ -248,6 +252,14 @@ class _Free(torch.nn.Module):
 def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
     for g in opt.param_groups:
         g["lr"] = lr * g.get("mult", 1.0)
+
+
+def _on(module: torch.nn.Module, device) -> torch.nn.Module:
+    """``module`` itself if its buffers are on ``device``, else a copy moved there (the caller's stays put)."""
+    buf = next(iter(module.buffers()), None)
+    if buf is None or buf.device == torch.device(device):
+        return module
+    return copy.deepcopy(module).to(device)
 
 
 def _lr_at(step: int, total: int, lr: float, final_frac: float = 0.1) -> float:
@@ -383,7 +395,7 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
     if init is None:
         init, hyp_losses = initial_alignment(body_model, template_indices, pts, iters=global_iters, return_all=True)
     skin = Skinner(body_model, template_indices, device=device)
-    prior = prior.to(device)
+    prior = _on(prior, device)
     free = _Free(init.to(device))
     terms: dict[str, torch.Tensor] = {}
 
@@ -449,7 +461,7 @@ def _chamfer_terms(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s
 
 
 def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor,
-                   direction: Direction = "both", prior: PosePrior | None = None, iters: int = 100,
+                   direction: Direction = "both", prior: PosePrior | None = None, iters: int = 150,
                    lr: float = 0.01, sigma: tuple[float, float] = (0.05, 0.015), nn_every: int = 2,
                    weights: dict[str, float] | None = None, max_scan_points: int | None = 20000,
                    seed: int = 0, betas_lr_mult: float = 5.0) -> tuple[BodyParams, dict]:
@@ -475,7 +487,7 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
         scan = scan[torch.randperm(len(scan), generator=g)[:max_scan_points].to(device)]
     skin = Skinner(body_model, _surface_indices(body_model), device=device)
     scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
-    prior = prior.to(device) if prior is not None else None
+    prior = _on(prior, device) if prior is not None else None
     free = _Free(params.to(device))
     opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
 
@@ -556,7 +568,7 @@ def _torch_sparse(mat: sp.csr_matrix, device) -> torch.Tensor:
     coo = mat.tocoo()
     idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.long)
     return torch.sparse_coo_tensor(idx, torch.as_tensor(coo.data, dtype=torch.float32), coo.shape,
-                                   device=device).coalesce()
+                                   device=device, check_invariants=True).coalesce()
 
 
 def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor, iters: int = 150,
