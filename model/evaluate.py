@@ -52,9 +52,9 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
         gt_template = body.vertices[tpl.indices]
         pristine = NFICPResult(network=engine.checkpoint.network, feats=encode_scan(engine.checkpoint.network, pts))
         rows["backbone"].append(metrics.vertex_error(
-            norm.normalized_to_metres(stage_descent(engine, pristine, opts).points), gt_template))
+            norm.normalized_to_metres(stage_descent(engine, pristine, pts, opts)[0].points), gt_template))
         refined = stage_nficp(engine, pts, opts)
-        template_metric = norm.normalized_to_metres(stage_descent(engine, refined, opts).points)
+        template_metric = norm.normalized_to_metres(stage_descent(engine, refined, pts, opts)[0].points)
         rows["nficp"].append(metrics.vertex_error(template_metric, gt_template))
         params, _ = stage_fit(engine, template_metric)
         rows["fit"].append(metrics.vertex_error(body_vertices(engine, params), body.vertices))

@@ -20,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from model.body_model import BodyModel, load_body_model
 from model.checkpoint import Checkpoint, load_checkpoint
@@ -66,6 +67,7 @@ class RegistrationOptions:
     nficp_steps: int = 20
     nficp_lr: float = 1e-4
     descent_steps: int = 30
+    start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
     max_refine_points: int = 8000
 
     @classmethod
@@ -103,9 +105,25 @@ def stage_nficp(engine: Engine, points: np.ndarray, opts: RegistrationOptions) -
     return nficp_refine(engine.checkpoint.network, points, steps=opts.nficp_steps, lr=opts.nficp_lr)
 
 
-def stage_descent(engine: Engine, refined: NFICPResult, opts: RegistrationOptions) -> DescentResult:
-    start = start_points(engine.checkpoint.template)
-    return vertex_descent(refined.network, refined.feats, start, steps=opts.descent_steps)
+def stage_descent(engine: Engine, refined: NFICPResult, points: np.ndarray,
+                  opts: RegistrationOptions) -> tuple[DescentResult, dict]:
+    """Vertex descent from the rest template turned to each of ``opts.start_yaws``; keeps the result that
+    lies best on the scan (symmetric Chamfer between the 690 points and the scan, normalised frame).
+
+    A field trained for a few thousand steps does not pull every start to the same place; trying a few
+    starting yaws and checking them against the scan costs about a second each."""
+    tree = cKDTree(points)
+    best, scores = None, []
+    for yaw in opts.start_yaws:
+        result = vertex_descent(refined.network, refined.feats,
+                                start_points(engine.checkpoint.template, yaw), steps=opts.descent_steps)
+        to_scan, _ = tree.query(result.points)
+        from_scan, _ = cKDTree(result.points).query(points[:: max(1, len(points) // 4000)])
+        score = float(to_scan.mean() + from_scan.mean())
+        scores.append(round(score, 5))
+        if best is None or score < best[0]:
+            best = (score, result, yaw)
+    return best[1], {"start_yaw": best[2], "chamfer_by_start_yaw": scores}
 
 
 def stage_fit(engine: Engine, points_metric: np.ndarray) -> tuple[BodyParams, dict]:
@@ -170,8 +188,9 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     refined = timed("nficp", 0.10, lambda: stage_nficp(engine, pts_norm, opts))
     metrics["nficp_loss_before"] = refined.losses[0]
     metrics["nficp_loss_after"] = refined.losses[-1]
-    descent = timed("descent", 0.30, lambda: stage_descent(engine, refined, opts))
+    descent, descent_info = timed("descent", 0.30, lambda: stage_descent(engine, refined, pts_norm, opts))
     metrics["descent_residual"] = descent.residual
+    metrics["descent"] = descent_info
     template_metric = norm.normalized_to_metres(descent.points)
     scan_metric = norm.to_metres_frame(scan.points)
     params, fit_info = timed("fit", 0.40, lambda: stage_fit(engine, template_metric))
