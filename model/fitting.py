@@ -376,16 +376,24 @@ def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float
 def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor, prior: PosePrior,
                   iters: int = 400, weights: dict[str, float] | None = None, lr: float = 0.03,
                   init: BodyParams | None = None, global_iters: int = 40,
-                  betas_lr_mult: float = 5.0, lbfgs_iters: int = 0,
+                  betas_lr_mult: float = 5.0, lbfgs_iters: int = 100,
                   smooth: float = 1e-6, shape_solves: tuple[float, ...] = (0.3, 0.6)) -> tuple[BodyParams, dict]:
-    """Fit the body model to the 690 predicted template points (690, 3), metres.
+    """Fit the body model to the 690 predicted template points ``points`` (690, 3), metres.
 
-    Energy: mean_i |v_i(theta) - p_i|_2  +  w_prior * prior(body_pose)  +  w_betas * |betas|^2, with v_i the
-    model's template vertices (``template_indices``) and ``weights`` overriding ``FIT_WEIGHTS``. Starts from
-    ``initial_alignment`` (or ``init``), then Adam on all parameters for ``iters`` steps (cosine lr decay from
-    ``lr``); the prior weight starts 10x higher and decays to its value over the first half (coarse to fine).
-    Returns (params on ``points``' device, info) with info keys: "loss", "data" (final mean point distance, m),
-    "prior", "seconds", "hypothesis_losses".
+    Energy: mean_i |v_i - p_i|_2 + w_prior * prior(body_pose) + w_betas * |betas|^2 + w_scale * log(scale)^2,
+    with v_i the model's template vertices (``template_indices``, (690,) vertex ids) and ``weights`` overriding
+    ``FIT_WEIGHTS``. Schedule:
+
+    1. ``initial_alignment`` (or ``init``): global-only, ``global_iters`` steps per yaw hypothesis;
+    2. Adam on all parameters for ``iters`` steps (cosine lr decay from ``lr``, betas ``betas_lr_mult`` x
+       faster; the prior weight starts 10x higher and decays to its value over the first half); at the
+       fractions ``shape_solves`` of the run, scale/betas/transl are re-solved in closed form
+       (``_solve_shape``: size is shared by scale and betas, a valley gradient steps crawl along);
+    3. ``lbfgs_iters`` L-BFGS evaluations (strong Wolfe) on all parameters, which settles the near-flat
+       root-orientation / hip / spine trade-off Adam leaves a few degrees off.
+
+    ``smooth`` (m) smooths the per-point norm at 0. Returns (params on ``points``' device, info) with info keys
+    "loss", "data" (final mean point distance, m), "prior" (energy), "seconds", "hypothesis_losses".
     """
     t0 = time.perf_counter()
     w = {**FIT_WEIGHTS, **(weights or {})}

@@ -134,6 +134,7 @@ class PosePrior(torch.nn.Module):
         self.elbow_slots = [s for s, _ in slots]
         self.register_buffer("elbow_axes", torch.as_tensor(np.stack([a for _, a in slots]), dtype=torch.float32))
         self.margin, self.hinge_weight = float(margin), float(hinge_weight)
+        self.floor = float(floor)
 
     @property
     def num_components(self) -> int:
@@ -146,6 +147,10 @@ class PosePrior(torch.nn.Module):
         z = torch.einsum("kde,bkd->bke", self.precision_chol, diff)
         logp = self.log_norm[None] - 0.5 * (z ** 2).sum(-1)
         return -torch.logsumexp(logp, dim=1)
+
+    def nll(self, body_pose: torch.Tensor) -> torch.Tensor:
+        """(B, 69) -> (B,) plain mixture negative log-likelihood in nats (no shift, no hinge)."""
+        return self.mixture_energy(body_pose) + self.floor
 
     def hinge_energy(self, body_pose: torch.Tensor) -> torch.Tensor:
         """(B, 69) -> (B,) sum of squared excursions beyond the bounds plus margin (rad^2), unweighted."""

@@ -166,6 +166,7 @@ def _perturbed(params: BodyParams, seed: int) -> BodyParams:
     ("full", "both", 0.015),
     ("partial", "scan_to_model", 0.03),
     ("clutter", "model_to_scan", 0.03),
+    ("clutter", "both", 0.015),  # only the robust kernel keeps the 20% clutter from dragging the body
 ])
 def test_refine_chamfer(bm, prior, bodies, fitted, case, direction, bound):
     body = bodies[0]
