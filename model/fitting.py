@@ -277,7 +277,8 @@ def _batch_params(betas, pose, orient, transl, scale) -> BodyParams:
 
 
 def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
-                      iters: int = 40, lr: float = 0.03, return_all: bool = False):
+                      iters: int = 40, lr: float = 0.03,
+                      return_all: bool = False) -> BodyParams | tuple[BodyParams, np.ndarray]:
     """Global orientation, translation and scale of the mean rest body for the 690 points (690, 3).
 
     Umeyama of the rest-pose template points onto ``points`` gives a first similarity (any yaw, even upside
@@ -315,8 +316,7 @@ def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, point
         losses = per_hyp.detach()
         if step == iters:
             break
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(step, iters, lr)
+        _set_lr(opt, _lr_at(step, iters, lr))
         opt.zero_grad(set_to_none=True)
         per_hyp.sum().backward()
         opt.step()
@@ -347,7 +347,6 @@ def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float
         eye = torch.eye(3, dtype=torch.float64, device=dev).expand(k, 3, 3)
         a = torch.cat([v0[..., None], dirs, eye], dim=2).reshape(3 * k, nb + 4)  # unknowns (s, c, t)
         b = pts.double().reshape(-1)
-        s_prev = float(free.log_scale.exp())
         # ridge rows: sqrt(w) (s - 1), sqrt(w) c (~ s betas), scaled to the mean-distance data term
         reg = torch.zeros(nb + 1, nb + 4, dtype=torch.float64, device=dev)
         reg[0, 0] = math.sqrt(w_scale)
@@ -370,7 +369,6 @@ def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float
         free.log_scale.fill_(math.log(s_new))
         free.betas.copy_((x[1:nb + 1] / s_new).float()[None])
         free.transl.copy_(x[nb + 1:].float()[None])
-        del s_prev
 
 
 def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor, prior: PosePrior,
@@ -477,8 +475,8 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
 
     Energy: GM(scan->model) + GM(model->scan) (or one of them, ``direction``) over the model's surface vertices
     (main component), with GM the Geman-McClure distance whose scale anneals from ``sigma[0]`` to ``sigma[1]``
-    (metres), + w_prior * prior(body_pose) + w_betas * |betas|^2 (``CHAMFER_WEIGHTS`` overridden by
-    ``weights``). "both" suits full scans, "scan_to_model" partial scans (hidden body parts are not pulled),
+    (metres), + w_prior * prior(body_pose) + w_betas * |betas|^2 + w_scale * log(scale)^2 (``CHAMFER_WEIGHTS``
+    overridden by ``weights``); Adam, ``iters`` steps, cosine lr decay from ``lr``. "both" suits full scans, "scan_to_model" partial scans (hidden body parts are not pulled),
     "model_to_scan" scans with clutter (points far from the body are never matched). Nearest neighbours are
     recomputed every ``nn_every`` Adam steps on detached points; scans above ``max_scan_points`` are randomly
     subsampled (``seed``). Returns (params on the scan's device, info) with "s2m"/"m2s" (mean nearest
@@ -614,8 +612,7 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     before = distances(base[surface])
     nn_s2m = nn_m2s = None
     for step in range(iters):
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(step, iters, lr)
+        _set_lr(opt, _lr_at(step, iters, lr))
         verts = (base + disp)[surface]
         if step % nn_every == 0:
             if direction in ("both", "scan_to_model"):

@@ -130,10 +130,10 @@ def micro(bm, tp):
     args = [torch.randn(1, 10, generator=g), 0.3 * torch.randn(1, 69, generator=g), torch.randn(1, 3, generator=g),
             torch.zeros(1, 3), torch.ones(1, 1)]
     args = [a.requires_grad_(True) for a in args]
+    sk_all, sk690 = Skinner(bm), Skinner(bm, tp.indices)
     for name, fn in (("smplx BodyModel, 13,718 vertices", lambda: bm(*args).vertices),
-                     ("Skinner, all 13,718 vertices", lambda: Skinner(bm)(*args)[0]),
+                     ("Skinner, all 13,718 vertices", lambda: sk_all(*args)[0]),
                      ("Skinner, 690 template vertices", lambda: sk690(*args)[0])):
-        sk690 = Skinner(bm, tp.indices)
         fn().sum().backward()
         t = time.perf_counter()
         for _ in range(20):
