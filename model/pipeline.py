@@ -52,6 +52,11 @@ class Engine:
 
 
 def load_engine(checkpoint: str | None = None, device: str = "auto", body_model: str | None = None) -> Engine:
+    """Load everything a registration needs. ``NFICP_THREADS`` caps torch's CPU threads: on a machine that
+    also runs other work, fewer threads than cores avoid OpenMP contention (measured: 10x slower at 2 threads
+    on 2 busy cores, see docs/BENCHMARKS.md)."""
+    if os.environ.get("NFICP_THREADS"):
+        torch.set_num_threads(max(1, int(os.environ["NFICP_THREADS"])))
     dev = resolve_device(device)
     bm = load_body_model(body_model).to(dev)
     ckpt = load_checkpoint(checkpoint, body_model=bm, device=dev)
