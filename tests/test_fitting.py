@@ -11,7 +11,6 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from model.body_model import load_body_model
 from model.fitting import (
     BodyParams,
     Skinner,
@@ -27,19 +26,13 @@ from model.fitting import (
 )
 from model.pose_prior import PosePrior, build_pose_prior, load_pose_prior
 from model.synthetic import _ELBOW_AXIS, POSE_HIGH, POSE_LOW, ScanOptions, make_bodies, make_scan, sample_poses
-from model.template import build_template
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def bm():
-    return load_body_model()
-
-
-@pytest.fixture(scope="module")
-def template(bm):
-    return build_template(bm.v_template.numpy(), bm.faces)
+def bm(body_model):  # the session-wide body model of tests/conftest.py (``template`` comes from there too)
+    return body_model
 
 
 @pytest.fixture(scope="module")
