@@ -17,9 +17,9 @@ from scipy.spatial import cKDTree
 
 from model import metrics
 from model.correspond import scan_body_correspondences, scan_to_scan
-from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_descent, stage_fit,
-                            stage_nficp, stage_refine)
-from model.scan_io import normalize
+from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_descent,
+                            stage_fit_and_refine, stage_nficp, stage_working_points)
+from model.scan_io import Scan, normalize
 from model.synthetic import EVAL_SEED, ScanOptions, make_bodies, make_scan
 from model.nficp import NFICPResult, encode_scan
 
@@ -48,18 +48,19 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
     for body in bodies:
         scan = make_scan(body, scan_opts, rng)
         t0 = time.perf_counter()
-        pts, norm = normalize(scan.points)
+        _, norm = normalize(scan.points)
+        pts = stage_working_points(Scan(points=scan.points.astype(np.float64), faces=None, normals=None,
+                                        file_type="npy"), norm)
         gt_template = body.vertices[tpl.indices]
         pristine = NFICPResult(network=engine.checkpoint.network, feats=encode_scan(engine.checkpoint.network, pts))
         rows["backbone"].append(metrics.vertex_error(
-            norm.normalized_to_metres(stage_descent(engine, pristine, pts, opts)[0].points), gt_template))
+            norm.normalized_to_metres(stage_descent(engine, pristine, pts, opts)[0][1].points), gt_template))
         refined = stage_nficp(engine, pts, opts)
-        template_metric = norm.normalized_to_metres(stage_descent(engine, refined, pts, opts)[0].points)
-        rows["nficp"].append(metrics.vertex_error(template_metric, gt_template))
-        params, _ = stage_fit(engine, template_metric)
-        rows["fit"].append(metrics.vertex_error(body_vertices(engine, params), body.vertices))
-        params, _, _ = stage_refine(engine, params, scan.points.astype(np.float64), opts)
-        verts = body_vertices(engine, params)
+        hypotheses = stage_descent(engine, refined, pts, opts)
+        rows["nficp"].append(metrics.vertex_error(norm.normalized_to_metres(hypotheses[0][1].points), gt_template))
+        outcome = stage_fit_and_refine(engine, hypotheses, norm, norm.normalized_to_metres(pts), opts, {})
+        rows["fit"].append(metrics.vertex_error(body_vertices(engine, outcome.fitted), body.vertices))
+        verts = body_vertices(engine, outcome.params)
         rows["refine"].append(metrics.vertex_error(verts, body.vertices))
         seconds.append(time.perf_counter() - t0)
         corrs.append(scan_body_correspondences(scan.points, verts))

@@ -20,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import trimesh
 from scipy.spatial import cKDTree
 
 from model.body_model import BodyModel, load_body_model
@@ -73,6 +74,7 @@ class RegistrationOptions:
     nficp_lr: float = 1e-4
     descent_steps: int = 30
     start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
+    fit_hypotheses: int = 2
     max_refine_points: int = 8000
 
     @classmethod
@@ -106,29 +108,51 @@ def _metric_to_input(norm: Normalization, pts: np.ndarray) -> np.ndarray:
     return norm.invert((np.asarray(pts, np.float64) - norm.center) * norm.scale)
 
 
+def stage_working_points(scan: Scan, norm: Normalization, max_points: int = 10000, voxel: float = 0.005,
+                         seed: int = 0) -> np.ndarray:
+    """(M, 3) normalised points of even density that the network and the refinement work on.
+
+    Scans come with any density: a mesh's vertices can crowd its detailed parts, a capture rig's cloud its
+    front. Meshes are resampled uniformly by area; then a voxel filter (0.5% of the largest side, ~0.9 cm on
+    an adult) keeps one point per cell, and at most ``max_points`` remain. Correspondences still use every
+    input vertex.
+    """
+    rng = np.random.default_rng(seed)
+    pts = norm.apply(scan.points)
+    if scan.is_mesh and scan.faces is not None and len(scan.faces) > 0:
+        mesh = trimesh.Trimesh(pts, scan.faces, process=False)
+        if mesh.area > 0:
+            pts = np.concatenate([trimesh.sample.sample_surface(mesh, 3 * max_points, seed=seed)[0], pts])
+    cells = np.floor(pts / voxel).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    pts = pts[np.sort(first)]
+    if len(pts) > max_points:
+        pts = pts[np.sort(rng.choice(len(pts), max_points, replace=False))]
+    return pts
+
+
 def stage_nficp(engine: Engine, points: np.ndarray, opts: RegistrationOptions) -> NFICPResult:
     return nficp_refine(engine.checkpoint.network, points, steps=opts.nficp_steps, lr=opts.nficp_lr)
 
 
 def stage_descent(engine: Engine, refined: NFICPResult, points: np.ndarray,
-                  opts: RegistrationOptions) -> tuple[DescentResult, dict]:
-    """Vertex descent from the rest template turned to each of ``opts.start_yaws``; keeps the result that
-    lies best on the scan (symmetric Chamfer between the 690 points and the scan, normalised frame).
+                  opts: RegistrationOptions) -> list[tuple[float, DescentResult, float]]:
+    """Vertex descent from the rest template turned to each of ``opts.start_yaws``; returns
+    ``(score, result, yaw)`` for each start, best first. The score is the symmetric Chamfer distance between
+    the 690 points and the scan (normalised frame): how well the result lies on the scan.
 
     A field trained for a few thousand steps does not pull every start to the same place; trying a few
     starting yaws and checking them against the scan costs about a second each."""
     tree = cKDTree(points)
-    best, scores = None, []
+    sub = points[:: max(1, len(points) // 4000)]
+    hypotheses = []
     for yaw in opts.start_yaws:
         result = vertex_descent(refined.network, refined.feats,
                                 start_points(engine.checkpoint.template, yaw), steps=opts.descent_steps)
         to_scan, _ = tree.query(result.points)
-        from_scan, _ = cKDTree(result.points).query(points[:: max(1, len(points) // 4000)])
-        score = float(to_scan.mean() + from_scan.mean())
-        scores.append(round(score, 5))
-        if best is None or score < best[0]:
-            best = (score, result, yaw)
-    return best[1], {"start_yaw": best[2], "chamfer_by_start_yaw": scores}
+        from_scan, _ = cKDTree(result.points).query(sub)
+        hypotheses.append((float(to_scan.mean() + from_scan.mean()), result, float(yaw)))
+    return sorted(hypotheses, key=lambda h: h[0])
 
 
 def stage_fit(engine: Engine, points_metric: np.ndarray) -> tuple[BodyParams, dict]:
@@ -152,6 +176,48 @@ def stage_refine(engine: Engine, params: BodyParams, scan_metric: np.ndarray,
         displacements = refine_detail(engine.body_model, params, target)
         displacements = displacements.detach().cpu().numpy()
     return params, displacements, info
+
+
+def surface_distance(verts: np.ndarray, points: np.ndarray, kind: str) -> float:
+    """Mean distance between a body (V, 3) and scan points (N, 3) in the direction the scan kind trusts."""
+    s2m = float(cKDTree(verts).query(points)[0].mean())
+    m2s = float(cKDTree(points).query(verts[::4])[0].mean())
+    return {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
+
+
+@dataclass
+class FitOutcome:
+    fitted: BodyParams  # after the fit to the 690 points
+    params: BodyParams  # after refinement
+    displacements: np.ndarray | None  # (V, 3) for refinement "detail"
+    template_metric: np.ndarray  # (690, 3) the descent result it started from
+    info: dict
+
+
+def stage_fit_and_refine(engine: Engine, hypotheses: list[tuple[float, DescentResult, float]],
+                         norm: Normalization, work_metric: np.ndarray, opts: RegistrationOptions,
+                         timings: dict[str, float]) -> FitOutcome:
+    """Fit and refine the ``opts.fit_hypotheses`` best descent results; keep the one whose final body lies
+    best on the scan. Body fits from a weak backbone fall into different minima; a second try is cheap."""
+    best, scores = None, []
+    for _, descent, yaw in hypotheses[:max(1, opts.fit_hypotheses)]:
+        template_metric = norm.normalized_to_metres(descent.points)
+        t0 = time.perf_counter()
+        fitted, fit_info = stage_fit(engine, template_metric)
+        t1 = time.perf_counter()
+        params, displacements, ref_info = stage_refine(engine, fitted, work_metric, opts)
+        t2 = time.perf_counter()
+        timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
+        timings["refine"] = round(timings.get("refine", 0.0) + t2 - t1, 3)
+        verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
+        score = surface_distance(verts, work_metric, opts.kind)
+        scores.append(round(score, 5))
+        if best is None or score < best[0]:
+            best = (score, FitOutcome(fitted, params, displacements, template_metric,
+                                      {"start_yaw": yaw, "fit": _json_safe(fit_info),
+                                       "refine": _json_safe(ref_info)}))
+    best[1].info["surface_distance_by_hypothesis_m"] = scores
+    return best[1]
 
 
 def body_vertices(engine: Engine, params: BodyParams) -> np.ndarray:
@@ -189,19 +255,21 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         timings[name] = round(time.perf_counter() - t0, 3)
         return value
 
-    pts_norm, norm = timed("normalize", 0.05, lambda: normalize(scan.points, opts.up, opts.units))
+    _, norm = timed("normalize", 0.05, lambda: normalize(scan.points, opts.up, opts.units))
+    pts_norm = timed("resample", 0.08, lambda: stage_working_points(scan, norm))
+    metrics["working_points"] = int(len(pts_norm))
     refined = timed("nficp", 0.10, lambda: stage_nficp(engine, pts_norm, opts))
     metrics["nficp_loss_before"] = refined.losses[0]
     metrics["nficp_loss_after"] = refined.losses[-1]
-    descent, descent_info = timed("descent", 0.30, lambda: stage_descent(engine, refined, pts_norm, opts))
-    metrics["descent_residual"] = descent.residual
-    metrics["descent"] = descent_info
-    template_metric = norm.normalized_to_metres(descent.points)
+    hypotheses = timed("descent", 0.30, lambda: stage_descent(engine, refined, pts_norm, opts))
+    metrics["descent_residual"] = hypotheses[0][1].residual
+    metrics["descent_chamfer_by_start_yaw"] = {round(y, 3): round(s, 5) for s, _, y in hypotheses}
     scan_metric = norm.to_metres_frame(scan.points)
-    params, fit_info = timed("fit", 0.40, lambda: stage_fit(engine, template_metric))
-    metrics["fit"] = _json_safe(fit_info)
-    params, displacements, ref_info = timed("refine", 0.60, lambda: stage_refine(engine, params, scan_metric, opts))
-    metrics["refine"] = _json_safe(ref_info)
+    work_metric = norm.normalized_to_metres(pts_norm)
+    progress("fit", 0.40)
+    outcome = stage_fit_and_refine(engine, hypotheses, norm, work_metric, opts, timings)
+    metrics.update(outcome.info)
+    params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
     verts_metric = body_vertices(engine, params)
     if displacements is not None:
         verts_metric = verts_metric + displacements

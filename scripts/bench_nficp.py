@@ -56,7 +56,7 @@ def main() -> None:
             else:
                 refined = nficp_refine(net, pts, steps=steps, lr=lr, tune=tune, num_queries=queries)
             secs.append(time.perf_counter() - t0)
-            descent, _ = stage_descent(engine, refined, pts, opts)
+            descent = stage_descent(engine, refined, pts, opts)[0][1]
             errs.append(np.linalg.norm(norm.normalized_to_metres(descent.points) - body.vertices[tpl.indices],
                                        axis=1).mean() * 100)
         print(f"| {label} | {np.mean(errs):.2f} | {np.mean(secs):.2f} |")
