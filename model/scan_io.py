@@ -16,6 +16,7 @@ Safety rules every loader here follows:
 from __future__ import annotations
 
 import io
+import mmap
 import os
 import re
 import tempfile
@@ -45,6 +46,8 @@ __all__ = [
     "file_type_from_name",
     "load_scan_bytes",
     "load_scan",
+    "check_scan_file",
+    "ScanInfo",
     "sniff_scan_bytes",
     "parse_up_axis",
     "parse_units",
@@ -67,6 +70,16 @@ FACES_PER_POINT_CAP = 4
 MAX_ARRAY_COLUMNS = 16
 #: How far into a PLY file we look for ``end_header`` (real headers are a few hundred bytes).
 _PLY_MAX_HEADER = 64 * 1024
+
+#: Read plain binary little-endian PLY files (vertices, optionally triangles) with numpy alone, straight
+#: from the bytes or a memory map, instead of through trimesh: same points, faces, normals and errors,
+#: without copying the data. ``NFICP_SCAN_FAST_PATH=0`` (or setting this to False) parses every PLY with
+#: trimesh as before, e.g. to compare the two.
+def _env_flag(value: str | None) -> bool:
+    return (value or "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+FAST_PLY = _env_flag(os.environ.get("NFICP_SCAN_FAST_PATH"))
 
 _TEXT_TYPES = ("xyz", "pts", "txt")
 
@@ -236,20 +249,33 @@ _PLY_TYPE_SIZES = {
 }
 
 
+_PLY_NUMPY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4",
+    "double": "f8", "float64": "f8",
+}
+
+
 @dataclass
 class _PlyElement:
     name: str
     count: int
     # (name, size in bytes or None for a list, count size, item size) per property
     props: list[tuple[str, int | None, int, int]] = field(default_factory=list)
+    # (type, None) or, for a list, (count type, item type) per property, as written in the header
+    types: list[tuple[str, str | None]] = field(default_factory=list)
 
 
-def _ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
+def _ply_header(data: Any) -> tuple[str, list[_PlyElement], int]:
     """Parse a PLY header without touching the body: (format, elements, body offset).
 
     Done by hand so that counts can be checked against the caps before trimesh allocates anything.
+    ``data`` is the whole file as ``bytes`` or a read-only ``mmap`` (only ``find``, slicing and ``len``
+    are used).
     """
-    if not (data.startswith(b"ply\n") or data.startswith(b"ply\r\n")):
+    if not (data[:4] == b"ply\n" or data[:5] == b"ply\r\n"):
         raise _unparsable("ply", "missing 'ply' magic line")
     end = data.find(b"end_header", 0, _PLY_MAX_HEADER)
     if end < 0:
@@ -277,8 +303,10 @@ def _ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
                 if tok[2] not in _PLY_TYPE_SIZES or tok[3] not in _PLY_TYPE_SIZES:
                     raise _unparsable("ply", f"unknown property type in {raw.strip()!r}")
                 elements[-1].props.append((tok[4], None, _PLY_TYPE_SIZES[tok[2]], _PLY_TYPE_SIZES[tok[3]]))
+                elements[-1].types.append((tok[2], tok[3]))
             elif len(tok) == 3 and tok[1] in _PLY_TYPE_SIZES:
                 elements[-1].props.append((tok[2], _PLY_TYPE_SIZES[tok[1]], 0, 0))
+                elements[-1].types.append((tok[1], None))
             else:
                 raise _unparsable("ply", f"bad property line {raw.strip()!r}")
         else:
@@ -288,9 +316,13 @@ def _ply_header(data: bytes) -> tuple[str, list[_PlyElement], int]:
     return fmt, elements, body_start
 
 
-def _check_ply_header(data: bytes, caps: _Caps) -> tuple[int, int]:
-    """Validate a PLY header against the caps and the body size: (declared vertices, declared faces)."""
-    fmt, elements, body_start = _ply_header(data)
+def _check_ply_header(data: Any, caps: _Caps, parsed: tuple | None = None) -> tuple[int, int]:
+    """Validate a PLY header against the caps and the body size: (declared vertices, declared faces).
+
+    ``data`` may be a memory map for a binary file (an ASCII body is counted with ``bytes`` methods).
+    ``parsed`` is ``_ply_header(data)`` when the caller already has it.
+    """
+    fmt, elements, body_start = parsed if parsed is not None else _ply_header(data)
     by_name = {e.name: e for e in elements}
     vertex = by_name.get("vertex")
     if vertex is None:
@@ -324,10 +356,122 @@ def _check_ply_header(data: bytes, caps: _Caps) -> tuple[int, int]:
     return vertex.count, n_faces
 
 
+@dataclass(frozen=True)
+class _PlyLayout:
+    """Where the arrays of a plain binary little-endian PLY lie: read with ``np.frombuffer``, no parser."""
+
+    n_vertices: int
+    vertex_dtype: np.dtype
+    vertex_offset: int
+    n_faces: int
+    face_dtype: np.dtype | None
+    face_offset: int
+
+
+# Bytes a header may hold for the fast path: printable ASCII, tabs and line ends.
+_FAST_HEADER_CHARS = re.compile(rb"[\x20-\x7e\t\r\n]*")
+
+
+def _fast_ply_layout(data: Any, parsed: tuple) -> _PlyLayout | None:
+    """The layout of ``data`` when the numpy fast path reads it exactly as trimesh's loader would, else None.
+
+    Taken only for files whose every detail both readers agree on: binary little-endian; a plain header
+    (format on the second line, no blank or odd lines, ``end_header`` alone on its line); a ``vertex``
+    element of scalar properties with distinct names, and at most a ``face`` element holding one
+    ``vertex_indices``/``vertex_index`` list of integers whose first row has 3 items (and then no
+    texture-coordinate vertex properties, which trimesh would index with the faces); and a body of
+    exactly the size that layout needs. trimesh reads a list's length from its first row and the rest
+    at that stride, which is what this does. Anything else (ASCII, big-endian, quads, extra elements,
+    trailing or missing bytes...) goes through trimesh, so its errors stay as they were.
+    """
+    fmt, elements, body_start = parsed
+    if fmt != "binary_little_endian" or not 0 < body_start <= len(data):
+        return None
+    header = data[:body_start]
+    if not header.endswith(b"\n") or not _FAST_HEADER_CHARS.fullmatch(header):
+        return None
+    lines = header[:-1].split(b"\n")
+    if any(b"\r" in (line[:-1] if line.endswith(b"\r") else line) for line in lines):
+        return None  # a CR that does not end a line: the two readers would split lines differently
+    toks = [line.split() for line in lines]
+    if (
+        len(toks) < 3
+        or toks[0] != [b"ply"]
+        or toks[1] != [b"format", b"binary_little_endian", b"1.0"]
+        or toks[-1] != [b"end_header"]
+        or any(not t for t in toks)
+    ):
+        return None
+    if [e.name for e in elements] not in (["vertex"], ["vertex", "face"]):
+        return None
+    vertex = elements[0]
+    names = [p[0] for p in vertex.props]
+    if len(set(names)) != len(names) or any(t[1] is not None for t in vertex.types):
+        return None
+    vdt = np.dtype([(n, "<" + _PLY_NUMPY_TYPES[t[0]]) for n, t in zip(names, vertex.types)])
+    v_bytes = vertex.count * vdt.itemsize
+    body = len(data) - body_start
+    n_faces, fdt = 0, None
+    if len(elements) == 2:
+        face = elements[1]
+        if len(face.props) != 1 or face.types[0][1] is None or face.props[0][0] not in ("vertex_indices",
+                                                                                          "vertex_index"):
+            return None
+        ctype, itype = (_PLY_NUMPY_TYPES[t] for t in face.types[0])
+        if itype[0] == "f":
+            return None
+        if face.count:
+            at = body_start + v_bytes
+            if body < v_bytes + int(ctype[1]):
+                return None
+            if int(np.frombuffer(data, dtype="<" + ctype, count=1, offset=at)[0]) != 3:
+                return None
+            if any({u, v} <= set(names) for u, v in (("texture_u", "texture_v"), ("u", "v"), ("s", "t"))):
+                return None
+            n_faces = face.count
+            fdt = np.dtype([("n", "<" + ctype), ("v", "<" + itype, (3,))])
+    if body != v_bytes + (n_faces * fdt.itemsize if fdt is not None else 0):
+        return None
+    return _PlyLayout(vertex.count, vdt, body_start, n_faces, fdt, body_start + v_bytes)
+
+
+def _fast_ply_views(data: Any, layout: _PlyLayout) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(N, 3) positions, (F, 3) faces or None, and the vertex records: views of ``data``, not copies
+    (positions are a copy only when x, y, z are not three adjacent fields of one type)."""
+    v = np.frombuffer(data, dtype=layout.vertex_dtype, count=layout.n_vertices, offset=layout.vertex_offset)
+    fx, fy, fz = (layout.vertex_dtype.fields[c] for c in "xyz")
+    t = fx[0]
+    if fy[0] == t and fz[0] == t and fy[1] == fx[1] + t.itemsize and fz[1] == fy[1] + t.itemsize:
+        xyz = np.ndarray((layout.n_vertices, 3), dtype=t, buffer=data, offset=layout.vertex_offset + fx[1],
+                         strides=(layout.vertex_dtype.itemsize, t.itemsize))
+    else:
+        xyz = np.column_stack([v["x"], v["y"], v["z"]])
+    faces = None
+    if layout.face_dtype is not None:
+        faces = np.frombuffer(data, dtype=layout.face_dtype, count=layout.n_faces, offset=layout.face_offset)["v"]
+    return xyz, faces, v
+
+
+def _fast_ply_arrays(data: Any, layout: _PlyLayout) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """What ``_load_ply`` returns, read by the fast path; every array is a copy (``data`` may be closed)."""
+    xyz, faces, v = _fast_ply_views(data, layout)
+    pts = np.array(xyz, dtype=np.float64)
+    f = None if faces is None else np.array(faces, dtype=np.int64)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(layout.vertex_dtype.names):
+        normals = np.column_stack([v["nx"], v["ny"], v["nz"]]).astype(np.float64)
+    return pts, f, normals
+
+
 def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    n_vertices, _ = _check_ply_header(data, caps)
+    parsed = _ply_header(data)
+    n_vertices, _ = _check_ply_header(data, caps, parsed)
     if n_vertices == 0:
         raise ScanError("empty", "the PLY file holds no vertices", 422)
+    if FAST_PLY:
+        layout = _guarded("ply", lambda: _fast_ply_layout(data, parsed))
+        if layout is not None:
+            return _guarded("ply", lambda: _fast_ply_arrays(data, layout))
     # fix_texture=False: re-indexing vertices by UV would break the file's vertex order;
     # skip_materials + a refusing resolver: a TextureFile comment must never open a file.
     kw = _guarded(
@@ -583,16 +727,69 @@ def _load_npz(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
 
 
 def _enough_distinct(points: np.ndarray, k: int) -> bool:
-    """Whether ``points`` (N, 3) holds at least ``k`` distinct rows.
+    """Whether ``points`` (N, 3) of any numeric dtype (finite) holds at least ``k`` distinct rows. Exact.
 
-    Try a prefix first: if it already has k distinct rows we avoid sorting millions of points.
+    Rows compare by value (``-0.0 == 0.0``), as ``np.unique(axis=0)`` does, so float32 data and its
+    float64 copy get the same answer. Cheapest evidence first: a prefix, then an even sample of 4k rows
+    (a real scan is decided there, in well under a millisecond); then the distinct values of each
+    coordinate (k of them in one column mean k distinct rows); only when every column has fewer than k
+    values do rows get exact integer codes (< k**3, no overflow) that are counted in one 1-D pass.
+    No sort of whole rows: a hostile file of many copies of a few points costs 1-D sorts, not the
+    (N, 3) row sort that took seconds on two million points.
     """
-    if len(points) < k:
+    n = len(points)
+    if n < k:
         return False
-    head = points[: 4 * k]
-    if len(np.unique(head, axis=0)) >= k:
+    if k <= 1:
         return True
-    return len(np.unique(points, axis=0)) >= k
+    if len(np.unique(points[: 4 * k], axis=0)) >= k:
+        return True
+    step = max(1, n // (4 * k))
+    if len(np.unique(points[::step][: 4 * k], axis=0)) >= k:
+        return True
+    values = []
+    for c in range(points.shape[1]):
+        u = np.unique(points[:, c])
+        if len(u) >= k:
+            return True
+        values.append(u)
+    code = np.zeros(n, dtype=np.int64)
+    for c, u in enumerate(values):
+        code *= len(u)
+        code += np.searchsorted(u, points[:, c])
+    return len(np.unique(code)) >= k
+
+
+def _check_points(file_type: str, pts: np.ndarray, caps: _Caps) -> None:
+    """The refusals every scan's (N, 3) points get, on any numeric dtype (no float64 copy needed)."""
+    n = len(pts)
+    if n == 0:
+        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
+    if n > caps.max_points:
+        raise _too_many_points(n, caps.max_points)
+    if pts.dtype.kind == "f" and not np.isfinite(pts).all():
+        bad = int((~np.isfinite(pts)).any(axis=1).sum())
+        raise ScanError("non_finite", f"{bad} of {n} points have NaN or infinite coordinates", 422)
+    if not _enough_distinct(pts, caps.min_points):
+        raise ScanError(
+            "too_few_points", f"the scan has fewer than {caps.min_points} distinct points ({n} in all)", 422
+        )
+
+
+def _check_faces(file_type: str, faces: np.ndarray | None, n: int, caps: _Caps) -> np.ndarray | None:
+    """Checked (F, 3) integer faces indexing ``n`` points, as given (not converted), or None for none."""
+    if faces is None:
+        return None
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        return None
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in ("i", "u"):
+        raise _unparsable(file_type, f"faces have shape {faces.shape} / dtype {faces.dtype}")
+    if len(faces) > caps.max_faces:
+        raise _too_many_points(len(faces), caps.max_faces, "faces")
+    if faces.min() < 0 or faces.max() >= n:
+        raise _unparsable(file_type, f"faces reference vertices outside 0..{n - 1}")
+    return faces
 
 
 def _validate(
@@ -607,29 +804,10 @@ def _validate(
         raise _unparsable(file_type, f"vertices have shape {pts.shape}, expected (N, 3)")
     pts = np.ascontiguousarray(pts, dtype=np.float64)
     n = len(pts)
-    if n == 0:
-        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
-    if n > caps.max_points:
-        raise _too_many_points(n, caps.max_points)
-    if not np.isfinite(pts).all():
-        bad = int((~np.isfinite(pts)).any(axis=1).sum())
-        raise ScanError("non_finite", f"{bad} of {n} points have NaN or infinite coordinates", 422)
-    if not _enough_distinct(pts, caps.min_points):
-        raise ScanError(
-            "too_few_points", f"the scan has fewer than {caps.min_points} distinct points ({n} in all)", 422
-        )
+    _check_points(file_type, pts, caps)
+    faces = _check_faces(file_type, faces, n, caps)
     if faces is not None:
-        faces = np.asarray(faces)
-        if faces.size == 0:
-            faces = None
-        else:
-            if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in ("i", "u"):
-                raise _unparsable(file_type, f"faces have shape {faces.shape} / dtype {faces.dtype}")
-            if len(faces) > caps.max_faces:
-                raise _too_many_points(len(faces), caps.max_faces, "faces")
-            if faces.min() < 0 or faces.max() >= n:
-                raise _unparsable(file_type, f"faces reference vertices outside 0..{n - 1}")
-            faces = np.ascontiguousarray(faces, dtype=np.int64)
+        faces = np.ascontiguousarray(faces, dtype=np.int64)
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64)
         # normals are a convenience, never a reason to refuse a scan: drop unusable ones
@@ -670,13 +848,61 @@ def load_scan_bytes(
     caps = _Caps(int(max_bytes), int(max_points), int(min_points))
     if len(data) > caps.max_bytes:
         raise ScanError("too_large", f"the upload is {len(data)} bytes; the limit is {caps.max_bytes}", 413)
-    if not data.strip():
+    if not data or data.isspace():  # == ``not data.strip()``, without copying the upload
         raise ScanError("empty", "the upload is empty", 422)
     if ft in _TEXT_TYPES:
         pts, faces, normals = _load_text(data, ft, caps)
     else:
         pts, faces, normals = _LOADERS[ft](data, caps)
     return _guarded(ft, lambda: _validate(ft, pts, faces, normals, caps))
+
+
+def _caps_of(caps: dict) -> _Caps:
+    return _Caps(int(caps.get("max_bytes", DEFAULT_MAX_BYTES)), int(caps.get("max_points", DEFAULT_MAX_POINTS)),
+                 int(caps.get("min_points", DEFAULT_MIN_POINTS)))
+
+
+def _open_checked(path: str | os.PathLike, file_type: str | None, caps: dict) -> tuple[Path, str, int]:
+    p = Path(path)
+    ft = _check_type(file_type) if file_type is not None else file_type_from_name(p.name)
+    max_bytes = _caps_of(caps).max_bytes
+    size = p.stat().st_size
+    if size > max_bytes:
+        raise ScanError("too_large", f"the file is {size} bytes; the limit is {max_bytes}", 413)
+    return p, ft, size
+
+
+def _with_fast_ply(p: Path, size: int, caps: _Caps, use: Callable[[mmap.mmap, _PlyLayout], Any]) -> Any:
+    """``use(memory map, layout)`` when ``p`` is a PLY file the fast path reads; None otherwise.
+
+    The header is checked against the caps first, with the same errors as :func:`load_scan_bytes`.
+    The map is closed when ``use`` returns, or, while an exception's traceback still holds a view of
+    it, when the last view goes.
+    """
+    if not FAST_PLY or size == 0:
+        return None
+    with open(p, "rb") as fh:
+        # populated up front: one call maps the file's cached pages instead of a fault per page
+        mm = mmap.mmap(fh.fileno(), 0, flags=mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0),
+                       prot=mmap.PROT_READ)
+    try:
+        if len(mm) != size or not (mm[:4] == b"ply\n" or mm[:5] == b"ply\r\n"):
+            return None  # not a PLY (or changed under us): the plain path says what is wrong
+        parsed = _ply_header(mm)
+        if parsed[0] == "ascii":
+            return None  # counted by the plain path, which reads the bytes
+        n_vertices, _ = _check_ply_header(mm, caps, parsed)
+        if n_vertices == 0:
+            raise ScanError("empty", "the PLY file holds no vertices", 422)
+        layout = _guarded("ply", lambda: _fast_ply_layout(mm, parsed))
+        if layout is None:
+            return None
+        return use(mm, layout)
+    finally:
+        try:
+            mm.close()
+        except BufferError:  # a traceback still holds a view: the map goes with it
+            pass
 
 
 def load_scan(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> Scan:
@@ -687,13 +913,50 @@ def load_scan(path: str | os.PathLike, file_type: str | None = None, **caps: int
     than ``max_bytes`` is refused from its size, before reading. A missing or unreadable path raises the
     usual ``OSError``: that is the caller's mistake, not the scan's.
     """
-    p = Path(path)
-    ft = _check_type(file_type) if file_type is not None else file_type_from_name(p.name)
-    max_bytes = int(caps.get("max_bytes", DEFAULT_MAX_BYTES))
-    size = p.stat().st_size
-    if size > max_bytes:
-        raise ScanError("too_large", f"the file is {size} bytes; the limit is {max_bytes}", 413)
+    p, ft, _ = _open_checked(path, file_type, caps)
     return load_scan_bytes(p.read_bytes(), ft, **caps)
+
+
+@dataclass(frozen=True)
+class ScanInfo:
+    """What :func:`check_scan_file` found: a scan that :func:`load_scan` would load."""
+
+    file_type: str
+    num_points: int
+    num_faces: int
+
+
+def check_scan_file(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> ScanInfo:
+    """Validate a scan file exactly as :func:`load_scan` would (same caps, same refusals, same codes)
+    and count its points and faces, as cheaply as possible: the submit-time check of the web API.
+
+    A binary PLY the fast path reads is checked in place, on a memory map of the file: its header
+    against the caps, then finiteness, distinct points and face indices on views of the file's own
+    numbers (float32 stays float32: no copy of the data at all). Every other file is loaded by
+    :func:`load_scan`. The file must not be truncated while it is checked (a memory map would fault):
+    the API checks its own private copy of an upload.
+    """
+    p, ft, size = _open_checked(path, file_type, caps)
+    if ft == "ply":
+        c = _caps_of(caps)
+
+        def check(mm: mmap.mmap, layout: _PlyLayout) -> ScanInfo:
+            def run() -> ScanInfo:
+                xyz, faces, _ = _fast_ply_views(mm, layout)
+                try:
+                    _check_points("ply", xyz, c)
+                    faces = _check_faces("ply", faces, len(xyz), c)
+                    return ScanInfo("ply", len(xyz), 0 if faces is None else len(faces))
+                finally:
+                    del xyz, faces  # no view of the map may outlive it
+
+            return _guarded("ply", run)
+
+        info = _with_fast_ply(p, size, c, check)
+        if info is not None:
+            return info
+    scan = load_scan(p, ft, **caps)
+    return ScanInfo(scan.file_type, scan.num_points, scan.num_faces)
 
 
 def sniff_scan_bytes(data: bytes, file_type: str, **caps: int) -> dict:

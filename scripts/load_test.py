@@ -12,6 +12,16 @@ Two modes:
 
 Only talks to the URL given (keep it on this machine). Jobs it creates are deleted at the end
 unless --keep. Exit code 1 if any request failed or a latency target (--p99-ms) was missed.
+
+The submit mode encodes the multipart body once (httpx's own encoder) and sends those same bytes on
+every request, so the load generator spends little CPU of its own: on a machine it shares with the
+server, that CPU would otherwise be taken from the server being measured. ``--client raw`` goes further:
+each client keeps one HTTP/1.1 connection and sends the whole pre-serialised request (request line,
+headers, that body) straight from one bytes object, reading back the status and the Content-Length
+body (plain http only); the server sees the same bytes either way. It reports its own CPU per request,
+and with ``--pids`` (the server's processes; their children are counted too, e.g. uvicorn ``--workers``,
+and a Redis) theirs, from /proc: with C ms of CPU per request in all on K cores, N closed-loop clients
+cannot see a mean latency below about N x C / K (``cpu_bound_latency_ms``).
 """
 
 from __future__ import annotations
@@ -19,9 +29,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import resource
+import socket
 import statistics
 import sys
 import time
+import urllib.parse
 from pathlib import Path
 
 import httpx
@@ -40,6 +54,87 @@ def make_ply(mb: float, seed: int = 0) -> bytes:
     return head + pts.tobytes()
 
 
+def _proc_cpu_s(pids: list[int]) -> float:
+    """User + system CPU seconds of these processes and their children, threads included (Linux /proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    seen, todo, total = set(), list(pids), 0
+    while todo:
+        pid = todo.pop()
+        if pid in seen:
+            continue
+        seen.add(pid)
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{tid}/children") as fh:
+                    todo += [int(c) for c in fh.read().split()]
+        except (OSError, ValueError, IndexError):
+            continue
+    return total / tick
+
+
+def _self_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+class RawConnection:
+    """One keep-alive HTTP/1.1 connection sending a pre-serialised request as is (the socket sends from
+    the bytes object, no copy) and reading the status and Content-Length body of the answer."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.sock: socket.socket | None = None
+        self.buf = b""
+
+    async def request(self, raw: bytes) -> tuple[int, bytes]:
+        loop = asyncio.get_running_loop()
+        if self.sock is None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self.sock.setblocking(False)
+            await loop.sock_connect(self.sock, (self.host, self.port))
+            self.buf = b""
+        try:
+            await loop.sock_sendall(self.sock, raw)
+            buf = self.buf
+            while b"\r\n\r\n" not in buf:
+                buf += await self._recv(loop)
+            head, _, rest = buf.partition(b"\r\n\r\n")
+            lines = head.split(b"\r\n")
+            status, length, close = int(lines[0].split()[1]), 0, False
+            for line in lines[1:]:
+                k, _, v = line.partition(b":")
+                k = k.strip().lower()
+                if k == b"content-length":
+                    length = int(v)
+                elif k == b"connection" and v.strip().lower() == b"close":
+                    close = True
+                elif k == b"transfer-encoding":
+                    raise ConnectionError("chunked answers are not supported by the raw client")
+            while len(rest) < length:
+                rest += await self._recv(loop)
+        except BaseException:
+            self.close()
+            raise
+        body, self.buf = rest[:length], rest[length:]
+        if close:
+            self.close()
+        return status, body
+
+    async def _recv(self, loop) -> bytes:
+        chunk = await loop.sock_recv(self.sock, 1 << 16)
+        if not chunk:
+            raise ConnectionError("the server closed the connection")
+        return chunk
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
 def pct(xs: list[float], p: float) -> float:
     xs = sorted(xs)
     if not xs:
@@ -51,42 +146,86 @@ def pct(xs: list[float], p: float) -> float:
 async def submit_mode(args) -> int:
     data = make_ply(args.mb)
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
+    # One multipart body, encoded by httpx, sent as is by every request (see the module docstring).
+    encoded = httpx.Request("POST", args.url + "/v1/jobs", files={"scan": ("load.ply", data)},
+                            data={"options": json.dumps({"refinement": "none"})})
+    body = encoded.read()
+    post_headers = {"content-type": encoded.headers["content-type"]}
+    url = urllib.parse.urlsplit(args.url)
+    if args.client == "raw":
+        if url.scheme != "http":
+            print("--client raw speaks plain http only", file=sys.stderr)
+            return 2
+        head = (f"POST {url.path.rstrip('/')}/v1/jobs HTTP/1.1\r\nHost: {url.netloc}\r\n"
+                f"Content-Type: {post_headers['content-type']}\r\nContent-Length: {len(body)}\r\n"
+                + "".join(f"{k}: {v}\r\n" for k, v in headers.items()) + "\r\n")
+        raw_request = head.encode("latin-1") + body
+        raw_conns = [RawConnection(url.hostname or "127.0.0.1", url.port or 80) for _ in range(args.clients)]
+    pids = [int(p) for p in args.pids.split(",") if p.strip()] if args.pids else []
     lat: list[float] = []
     failures: list[str] = []
     ids: list[str] = []
     limits = httpx.Limits(max_connections=args.clients, max_keepalive_connections=args.clients)
     async with httpx.AsyncClient(base_url=args.url, timeout=120, limits=limits, headers=headers) as client:
-        await client.get("/healthz")  # connection warm-up is not part of the measurement
+        # connection warm-up is not part of the measurement: open every connection first
+        if args.client == "raw":
+            probe = f"GET {url.path.rstrip('/')}/healthz HTTP/1.1\r\nHost: {url.netloc}\r\n\r\n".encode()
+            await asyncio.gather(*(c.request(probe) for c in raw_conns))
+        else:
+            await asyncio.gather(*(client.get("/healthz") for _ in range(args.clients)))
+
+        async def post(c: int) -> tuple[int, bytes]:
+            if args.client == "raw":
+                return await raw_conns[c].request(raw_request)
+            r = await client.post("/v1/jobs", content=body, headers=post_headers)
+            return r.status_code, r.content
 
         async def one_client(c: int) -> None:
             for i in range(args.requests):
                 t0 = time.perf_counter()
                 try:
-                    r = await client.post("/v1/jobs", files={"scan": (f"load-{c}-{i}.ply", data)},
-                                          data={"options": json.dumps({"refinement": "none"})})
+                    status, answer = await post(c)
                     dt = time.perf_counter() - t0
-                    if r.status_code == 202:
+                    if status == 202:
                         lat.append(dt)
-                        ids.append(r.json()["id"])
+                        ids.append(json.loads(answer)["id"])
                     else:
-                        failures.append(f"{r.status_code} {r.text[:200]}")
-                except httpx.HTTPError as e:
+                        failures.append(f"{status} {answer[:200]!r}")
+                except (httpx.HTTPError, OSError, ValueError) as e:
                     failures.append(f"{e.__class__.__name__}: {e}")
 
+        cpu0, srv0 = _self_cpu_s(), _proc_cpu_s(pids)
         t0 = time.perf_counter()
         await asyncio.gather(*(one_client(c) for c in range(args.clients)))
         wall = time.perf_counter() - t0
+        client_cpu, server_cpu = _self_cpu_s() - cpu0, _proc_cpu_s(pids) - srv0
+        if args.client == "raw":
+            for c in raw_conns:
+                c.close()
         if not args.keep:
             for j in ids:
                 await client.delete(f"/v1/jobs/{j}")
     out = {
-        "mode": "submit", "clients": args.clients, "requests": args.clients * args.requests,
+        "mode": "submit", "client": args.client, "clients": args.clients, "requests": args.clients * args.requests,
         "scan_bytes": len(data), "ok": len(lat), "failed": len(failures),
         "p50_ms": round(1000 * pct(lat, 50), 1), "p90_ms": round(1000 * pct(lat, 90), 1),
         "p99_ms": round(1000 * pct(lat, 99), 1), "max_ms": round(1000 * max(lat), 1) if lat else None,
         "mean_ms": round(1000 * statistics.fmean(lat), 1) if lat else None,
         "wall_s": round(wall, 2), "upload_MB_per_s": round(len(lat) * len(data) / 1e6 / wall, 1),
+        "requests_per_s": round(len(lat) / wall, 1),
     }
+    n_req = max(1, args.clients * args.requests)
+    out["client_cpu_ms_per_request"] = round(1000 * client_cpu / n_req, 1)
+    if pids:
+        out["server_cpu_ms_per_request"] = round(1000 * server_cpu / n_req, 1)
+        cores = os.cpu_count() or 1
+        per = (client_cpu + server_cpu) / n_req
+        out["cpu_bound_latency_ms"] = round(1000 * args.clients * per / cores, 1)
+        out["cores"] = cores
+    try:
+        out["load_average_1m"] = round(os.getloadavg()[0], 2)
+    except OSError:
+        pass
     print(json.dumps(out, indent=2))
     for f in failures[:5]:
         print("failure:", f, file=sys.stderr)
@@ -142,6 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=5, help="uploads per client (submit mode)")
     p.add_argument("--mb", type=float, default=5.0, help="size of each generated scan (submit mode)")
     p.add_argument("--p99-ms", type=float, default=100.0, help="fail if p99 exceeds this (0: no target)")
+    p.add_argument("--client", choices=["httpx", "raw"], default="httpx",
+                   help="httpx.AsyncClient, or one raw keep-alive socket per client (submit mode)")
+    p.add_argument("--pids", default="", help="comma-separated server process ids (children included) whose "
+                   "CPU per request to report (submit mode, Linux)")
     p.add_argument("--jobs", type=int, default=8, help="jobs to run (throughput mode)")
     p.add_argument("--scan", default="examples/scan.ply", help="scan to register (throughput mode)")
     p.add_argument("--options", default=json.dumps({"refinement": "chamfer"}), help="job options JSON")

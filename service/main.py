@@ -51,23 +51,46 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origin_list,
                            allow_methods=["GET", "POST", "DELETE"], allow_headers=["*"])
 
-    @app.middleware("http")
-    async def access_log(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        dt = time.perf_counter() - t0
-        if request.method == "POST" and response.status_code == 202:
-            submit_hist.observe(dt)
-        if request.url.path not in ("/healthz", "/readyz", "/metrics"):
-            log.info("request", extra={"method": request.method, "path": request.url.path,
-                                       "status_code": response.status_code,
-                                       "duration_ms": round(dt * 1000, 1)})
-        return response
+    app.add_middleware(AccessLog, submit_hist=submit_hist)
 
     for r in (jobs.router, batches.router, correspondences.router, health.router):
         app.include_router(r)
     _document_form_schemas(app)
     return app
+
+
+class AccessLog:
+    """Times every request (the ``nficp_submit_seconds`` histogram for accepted submits) and logs it.
+
+    Plain ASGI, not ``@app.middleware("http")``: Starlette's BaseHTTPMiddleware runs every chunk of a
+    request body through a task group of its own, which cost ~5 ms of CPU per 5 MB upload here (a third
+    of the API's CPU per submit). The duration is taken when the response starts, as ``call_next`` did.
+    """
+
+    def __init__(self, app, submit_hist):
+        self.app, self.submit_hist = app, submit_hist
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        started: dict = {}
+
+        async def send_timed(message):
+            if message["type"] == "http.response.start" and not started:
+                started.update(status=message["status"], dt=time.perf_counter() - t0)
+            await send(message)
+
+        await self.app(scope, receive, send_timed)
+        if not started:
+            return
+        status, dt = started["status"], started["dt"]
+        if scope["method"] == "POST" and status == 202:
+            self.submit_hist.observe(dt)
+        path = Request(scope).url.path
+        if path not in ("/healthz", "/readyz", "/metrics"):
+            log.info("request", extra={"method": scope["method"], "path": path, "status_code": status,
+                                       "duration_ms": round(dt * 1000, 1)})
 
 
 async def _outbox_sweeper(state: ServiceState, every_s: float = 30.0) -> None:

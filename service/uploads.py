@@ -2,6 +2,11 @@
 counted on the bytes actually received (413) and the type decided from the part's filename extension
 (415) before any of its data is stored. The filename is used for nothing else: files on disk are named
 by job id and type only. Validation of the content (``model.scan_io``) happens after the upload.
+
+Cost per upload, kept small because every submit pays it: each chunk uvicorn hands over (~256 KB) is
+written to the file from a memoryview of the chunk (no copy of the upload in Python), and the file is
+then checked in place (``model.scan_io.check_scan_file``: a memory map, numpy views, no parse into
+float64), in the threadpool so the event loop keeps reading other uploads meanwhile.
 """
 
 from __future__ import annotations
@@ -122,7 +127,7 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
             up.size += n
             if up.size > max_file_bytes:
                 raise APIError(413, "too_large", f"{up.field} exceeds the limit of {max_file_bytes} bytes")
-            state["fh"].write(data[start:end])
+            state["fh"].write(memoryview(data)[start:end])  # no copy of the chunk
         elif state["text"] is not None:
             v = form.fields[state["text"]]
             if len(v) + n > MAX_TEXT_FIELD_BYTES:
@@ -197,16 +202,18 @@ def options_from_obj(data):
 
 
 def validate_scan(path: Path, file_type: str, settings) -> int:
-    """Full parse with the engine's loader (a worker would choke on anything it refuses). Returns points."""
+    """Refuse at submit time whatever the engine's loader would refuse (a worker would choke on it):
+    ``check_scan_file`` gives exactly ``load_scan``'s verdict and codes, checking a plain binary PLY in
+    place and loading anything else fully. Returns the number of points. Sync: runs in the threadpool."""
     from model.errors import ScanError
-    from model.scan_io import load_scan
+    from model.scan_io import check_scan_file
 
     try:
-        scan = load_scan(path, file_type, max_bytes=settings.max_upload_bytes,
-                         max_points=settings.max_points, min_points=settings.min_points)
+        info = check_scan_file(path, file_type, max_bytes=settings.max_upload_bytes,
+                               max_points=settings.max_points, min_points=settings.min_points)
     except ScanError as e:
         raise APIError(int(getattr(e, "status", 422) or 422), e.code, e.message) from None
-    return scan.num_points
+    return info.num_points
 
 
 def move_into(src: Path, dst: Path) -> None:

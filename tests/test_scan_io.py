@@ -617,3 +617,281 @@ def test_normalize_refuses_degenerate() -> None:
         with pytest.raises(ScanError) as ei:
             normalize(pts)
         assert ei.value.code == code
+
+
+# --------------------------------------------------------------------------------------------------
+# the numpy fast path for binary little-endian PLY (and the in-place submit-time check)
+
+
+def _ply_custom(props: list[tuple[str, str]], rows: np.ndarray, *, faces: np.ndarray | None = None,
+                face_types: tuple[str, str] = ("uchar", "int"), face_name: str = "vertex_indices",
+                eol: str = "\n", comments: tuple[str, ...] = ()) -> bytes:
+    """A binary little-endian PLY with the vertex properties given as (PLY type, name)."""
+    codes = {t: scan_io._PLY_NUMPY_TYPES[t] for t, _ in props}
+    lines = ["ply", "format binary_little_endian 1.0", *(f"comment {c}" for c in comments),
+             f"element vertex {len(rows)}", *(f"property {t} {n}" for t, n in props)]
+    if faces is not None:
+        lines += [f"element face {len(faces)}", f"property list {face_types[0]} {face_types[1]} {face_name}"]
+    lines.append("end_header")
+    vdt = np.dtype([(n, "<" + codes[t]) for t, n in props])
+    v = np.zeros(len(rows), dtype=vdt)
+    for j, (_, n) in enumerate(props):
+        v[n] = rows[:, j]
+    body = v.tobytes()
+    if faces is not None:
+        c, i = (scan_io._PLY_NUMPY_TYPES[t] for t in face_types)
+        f = np.zeros(len(faces), dtype=[("n", "<" + c), ("v", "<" + i, (3,))])
+        f["n"], f["v"] = 3, faces
+        body += f.tobytes()
+    return (eol.join(lines) + eol).encode() + body
+
+
+def _fast_taken(data: bytes) -> bool:
+    return scan_io._fast_ply_layout(data, scan_io._ply_header(data)) is not None
+
+
+def _slow(data: bytes, monkeypatch, **caps):
+    with monkeypatch.context() as m:
+        m.setattr(scan_io, "FAST_PLY", False)
+        return _outcome(lambda: load_scan_bytes(data, "ply", **caps))
+
+
+def _outcome(fn):
+    """A scan's arrays, or the refusal's (code, status, message): what two paths must agree on."""
+    try:
+        s = fn()
+    except ScanError as e:
+        return ("error", e.code, e.status, e.message)
+    return ("scan", s.points, s.faces, s.normals)
+
+
+def _same(a, b) -> bool:
+    if a[0] != b[0]:
+        return False
+    if a[0] == "error":
+        return a == b
+    return all((x is None and y is None) or (x is not None and y is not None and x.dtype == y.dtype
+                                              and np.array_equal(x, y)) for x, y in zip(a[1:], b[1:]))
+
+
+def _check_file(tmp_path: Path, data: bytes, **caps):
+    p = tmp_path / "upload.ply"
+    p.write_bytes(data)
+    try:
+        info = scan_io.check_scan_file(p, "ply", **caps)
+    except ScanError as e:
+        return ("error", e.code, e.status, e.message)
+    return ("info", info.num_points, info.num_faces)
+
+
+def _fast_files(mesh, cloud):
+    verts, faces = mesh
+    normals = cloud / np.linalg.norm(cloud, axis=1, keepdims=True)
+    rgb = np.random.default_rng(RNG_SEED + 3).integers(0, 256, size=(len(cloud), 3))
+    f3 = [("float", "x"), ("float", "y"), ("float", "z")]
+    return {
+        "trimesh-export-mesh": ply_bytes(verts, faces),
+        "trimesh-export-cloud": ply_bytes(cloud),
+        "double-normals": _ply_double_with_normals(cloud, normals),
+        "float-rgb-after": _ply_custom(f3 + [("uchar", "red"), ("uchar", "green"), ("uchar", "blue")],
+                                       np.hstack([cloud, rgb])),
+        "interleaved-x-red-y-z": _ply_custom([("float", "x"), ("uchar", "red"), ("float", "y"), ("float", "z")],
+                                             np.hstack([cloud[:, :1], rgb[:, :1], cloud[:, 1:]])),
+        "order-z-y-x": _ply_custom([("float", "z"), ("float", "y"), ("float", "x")], cloud[:, ::-1]),
+        "mixed-types": _ply_custom([("double", "x"), ("float", "y"), ("int", "z")],
+                                   np.hstack([cloud[:, :2], np.round(cloud[:, 2:] * 1000)])),
+        "mesh-uint-ushort-faces": _ply_custom(f3, verts, faces=faces, face_types=("uint", "ushort"),
+                                              face_name="vertex_index"),
+        "mesh-crlf-comments": _ply_custom(f3, verts, faces=faces, eol="\r\n",
+                                          comments=("made by a scanner", "TextureFile /etc/hostname")),
+        "zero-faces": _ply_custom(f3, cloud, faces=np.zeros((0, 3), int)),
+        "cloud-with-uv": _ply_custom(f3 + [("float", "u"), ("float", "v")], np.hstack([cloud, cloud[:, :2]])),
+        "negative-zero-and-duplicates": _ply_custom(f3, np.vstack([cloud[:150], -0.0 * cloud[:50]])),
+    }
+
+
+def test_fast_ply_equals_trimesh_path(mesh, cloud, monkeypatch, tmp_path) -> None:
+    """Every file the fast path takes gives exactly the arrays (values and dtypes) the trimesh path gives,
+    and check_scan_file counts what load_scan loads."""
+    for name, data in _fast_files(mesh, cloud).items():
+        assert _fast_taken(data), name
+        fast, slow = _outcome(lambda: load_scan_bytes(data, "ply")), _slow(data, monkeypatch)
+        assert fast[0] == "scan" and _same(fast, slow), name
+        assert _check_file(tmp_path, data) == ("info", len(fast[1]), 0 if fast[2] is None else len(fast[2])), name
+        p = tmp_path / "scan.ply"
+        p.write_bytes(data)
+        assert _same(_outcome(lambda: load_scan(p)), slow), name
+    verts, faces = mesh
+    s = load_scan_bytes(ply_bytes(verts, faces), "ply")
+    np.testing.assert_allclose(s.points, verts, atol=1e-6)  # float32 on disk, order kept
+    np.testing.assert_array_equal(s.faces, faces)
+
+
+def test_fast_path_declines_what_it_does_not_read_like_trimesh(mesh, cloud) -> None:
+    """ASCII, big-endian, quads, extra elements, odd headers, wrong sizes: left to trimesh."""
+    verts, faces = mesh
+    f3 = [("float", "x"), ("float", "y"), ("float", "z")]
+    good = _ply_custom(f3, verts, faces=faces)
+    body = good.index(b"end_header\n") + len(b"end_header\n")
+    declined = {
+        "ascii": trimesh.Trimesh(verts, faces, process=False).export(file_type="ply", encoding="ascii"),
+        "big-endian": good.replace(b"binary_little_endian", b"binary_big_endian", 1),
+        "comment-before-format": good.replace(b"ply\n", b"ply\ncomment first\n", 1),
+        "blank-header-line": good.replace(b"element face", b"\nelement face", 1),
+        "end_header-inside-a-word": good.replace(b"end_header\n", b"comment xend_headerx\nend_header\n", 1),
+        "float-face-indices": _ply_custom(f3, verts, faces=faces, face_types=("uchar", "float")),
+        "quads": good[:body + 12 * len(verts)] + b"\x04" + good[body + 12 * len(verts) + 1:],  # first row: 4
+        "other-list-name": _ply_custom(f3, verts, faces=faces, face_name="indices"),
+        "extra-element": good[:body].replace(b"end_header", b"element edge 0\nproperty int vertex1\nend_header")
+        + good[body:],
+        "duplicate-property": _ply_custom(f3 + [("float", "red")], np.hstack([verts, verts[:, :1]]))
+        .replace(b"property float red", b"property float x", 1),
+        "list-in-vertex": good.replace(b"property float z", b"property float z\nproperty list uchar int n", 1),
+        "format-line-with-more": good.replace(b"little_endian 1.0", b"little_endian 1.0 ascii", 1),
+        "texcoords-with-faces": _ply_custom(f3 + [("float", "s"), ("float", "t")], np.hstack([verts, verts[:, :2]]),
+                                            faces=faces),
+        "trailing-junk": good + b"\x00" * 7,
+        "truncated": good[:-5],
+    }
+    for name, data in declined.items():
+        try:
+            parsed = scan_io._ply_header(data)
+        except ScanError:
+            continue
+        assert scan_io._fast_ply_layout(data, parsed) is None, name
+
+
+def test_fast_path_refusals_match_trimesh_path(mesh, cloud, monkeypatch, tmp_path) -> None:
+    """Truncated, oversized, NaN, too few, out-of-range faces: the same code, status and message from
+    the fast path, the trimesh path and the in-place check."""
+    verts, faces = mesh
+    f3 = [("float", "x"), ("float", "y"), ("float", "z")]
+    mesh_ply = _ply_custom(f3, verts, faces=faces)
+    cloud_ply = ply_bytes(cloud)
+    body = mesh_ply.index(b"end_header\n") + len(b"end_header\n")
+    nan = cloud.copy()
+    nan[[3, 50, 51]] = [np.nan, np.inf, -np.inf]
+    bad_faces = faces.copy()
+    bad_faces[7, 1] = len(verts)
+    cases = {
+        **{f"truncated-at-{c}": (mesh_ply[:c], {}) for c in (body, body + 12 * 50, len(mesh_ply) - 1)},
+        "trailing-junk": (mesh_ply + b"\x00" * 7, {}),
+        "too-many-points": (cloud_ply, {"max_points": 299}),
+        "too-many-faces": (mesh_ply, {"max_points": 70}),
+        "too-large": (cloud_ply, {"max_bytes": len(cloud_ply) - 1}),
+        "billions-declared": (_header("binary_little_endian", 4_000_000_000) + b"\x00" * 24, {}),
+        "non-finite": (ply_bytes(nan), {}),
+        "too-few-distinct": (ply_bytes(np.vstack([cloud[:50]] * 10)), {}),
+        "too-few-with-negative-zero": (_ply_custom(f3, np.vstack([cloud[:60], -0.0 * cloud[:60]])),
+                                       {"min_points": 110}),
+        "faces-out-of-range": (_ply_custom(f3, verts, faces=bad_faces), {}),
+        "empty-vertex-element": (_header("binary_little_endian", 0), {}),
+        "not-a-ply": (b"   \n\t", {}),
+        "no-xyz": (_ply_custom([("float", "x"), ("float", "y")], cloud[:, :2]), {}),
+    }
+    for name, (data, caps) in cases.items():
+        fast = _outcome(lambda: load_scan_bytes(data, "ply", **caps))
+        slow = _slow(data, monkeypatch, **caps)
+        assert fast[0] == "error" and fast == slow, (name, fast, slow)
+        checked = _check_file(tmp_path, data, **caps)
+        assert checked == _outcome(lambda: load_scan(tmp_path / "upload.ply", **caps)), name
+        if name != "too-large":  # a file's size is refused before reading, with its own wording
+            assert checked == fast, name
+    # the NaN count in the message is computed on the file's own float32 numbers
+    assert _outcome(lambda: load_scan_bytes(ply_bytes(nan), "ply"))[3].startswith("3 of 300 points")
+
+
+def test_fast_path_mutation_fuzz_agrees_with_trimesh(mesh, cloud, monkeypatch, tmp_path) -> None:
+    """Random byte flips, insertions and cuts of binary PLYs: all three readers reach the same verdict."""
+    verts, faces = mesh
+    rng = np.random.default_rng(RNG_SEED + 11)
+    seeds = [ply_bytes(verts, faces), ply_bytes(cloud),
+             _ply_custom([("float", "x"), ("uchar", "red"), ("float", "y"), ("float", "z")],
+                         np.hstack([cloud[:, :1], np.zeros((300, 1)), cloud[:, 1:]]))]
+    taken = 0
+    for data in seeds:
+        for _ in range(60):
+            b = bytearray(data)
+            op = rng.integers(4)
+            if op == 0:
+                for i in rng.integers(0, len(b), size=rng.integers(1, 8)):
+                    b[i] = int(rng.integers(256))
+            elif op == 1:  # the body only, where the fast path does its own reading
+                i = int(rng.integers(len(b) - 12 * 100, len(b)))
+                b[i:i + 4] = np.array([rng.choice([np.nan, np.inf, 1e30, -0.0])], "<f4").tobytes()
+            elif op == 2:
+                i = int(rng.integers(len(b)))
+                b[i:i] = rng.bytes(int(rng.integers(1, 16)))
+            else:
+                del b[int(rng.integers(len(b))):]
+            mutated = bytes(b)
+            fast = _outcome(lambda: load_scan_bytes(mutated, "ply", min_points=10))
+            slow = _slow(mutated, monkeypatch, min_points=10)
+            assert _same(fast, slow), (fast[:2], slow[:2])
+            checked = _check_file(tmp_path, mutated, min_points=10)
+            if fast[0] == "error":
+                assert checked == fast
+            else:
+                assert checked == ("info", len(fast[1]), 0 if fast[2] is None else len(fast[2]))
+            try:
+                taken += _fast_taken(mutated)
+            except ScanError:
+                pass
+    assert taken > 40  # the fuzz did exercise the fast path, not only the fallback
+
+
+def test_check_scan_file_other_types_and_fast_path_off(mesh, cloud, monkeypatch, tmp_path) -> None:
+    verts, faces = mesh
+    for label, data, ft, ev, ef in _cases(verts, faces, cloud):
+        p = tmp_path / f"scan.{ft}"
+        p.write_bytes(data)
+        info = scan_io.check_scan_file(p)
+        assert (info.file_type, info.num_points, info.num_faces) == (ft, len(ev), 0 if ef is None else len(ef)), label
+    p = tmp_path / "big.ply"
+    p.write_bytes(ply_bytes(cloud))
+    with pytest.raises(ScanError) as ei:
+        scan_io.check_scan_file(p, max_bytes=100)
+    assert (ei.value.code, ei.value.status) == ("too_large", 413)
+    monkeypatch.setattr(scan_io, "FAST_PLY", False)  # NFICP_SCAN_FAST_PATH=0: the full parse, same answer
+    assert scan_io.check_scan_file(p).num_points == 300
+
+
+def test_fast_path_flag_from_environment() -> None:
+    assert [scan_io._env_flag(v) for v in (None, "", "1", "yes", "0", "off", " False ", "no")] == [
+        True, True, True, True, False, False, False, False]
+    code = "import model.scan_io as s; print(s.FAST_PLY)"
+    env = {**os.environ, "NFICP_SCAN_FAST_PATH": "0"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_enough_distinct_is_exact() -> None:
+    """Against np.unique(axis=0) on many duplicates, few values per column, -0.0, any dtype."""
+    rng = np.random.default_rng(RNG_SEED + 5)
+    for trial in range(300):
+        n = int(rng.integers(1, 3000))
+        per = int(rng.integers(1, 8))
+        vals = rng.normal(size=(per, 3))
+        pts = np.stack([vals[rng.integers(0, per, n), c] for c in range(3)], axis=1)
+        if trial % 3 == 0:
+            pts[rng.random(n) < 0.3] *= -0.0
+        if trial % 4 == 0:
+            pts = np.vstack([pts, rng.normal(size=(int(rng.integers(0, 200)), 3))])
+            pts = pts[rng.permutation(len(pts))]
+        dt = (np.float64, np.float32, np.int32)[trial % 3]
+        pts = (pts * 5).astype(dt) if dt is np.int32 else pts.astype(dt)
+        distinct = len(np.unique(pts, axis=0))
+        for k in (1, 2, distinct, distinct + 1, 100):
+            assert scan_io._enough_distinct(pts, k) == (distinct >= k), (trial, k, distinct)
+
+
+def test_enough_distinct_hostile_copies_are_cheap() -> None:
+    """Two million copies of 99 points: decided exactly without sorting whole rows (was seconds)."""
+    import time
+
+    rng = np.random.default_rng(RNG_SEED + 6)
+    pts = rng.normal(size=(99, 3)).astype(np.float32)[np.sort(rng.integers(0, 99, 2_000_000))]
+    t0 = time.perf_counter()
+    assert not scan_io._enough_distinct(pts, 100)
+    assert scan_io._enough_distinct(pts, 99)
+    assert time.perf_counter() - t0 < 5.0  # generous for a loaded CI machine; ~0.6 s here
