@@ -6,6 +6,8 @@ factor about the origin applied before ``transl`` (the scan's frame may differ i
 
 from __future__ import annotations
 
+import contextlib
+import io
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,9 +82,11 @@ class BodyModel(torch.nn.Module):
         super().__init__()
         struct = Struct(**{k: v for k, v in arrays.items() if k in (
             "v_template", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "f")})
-        self.smpl = smplx.SMPL(model_path=None, data_struct=struct, num_betas=num_betas,
-                               create_betas=False, create_body_pose=False, create_global_orient=False,
-                               create_transl=False)
+        # smplx prints a warning about 10 shape coefficients to stdout, which would corrupt `--json` output.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.smpl = smplx.SMPL(model_path=None, data_struct=struct, num_betas=num_betas,
+                                   create_betas=False, create_body_pose=False, create_global_orient=False,
+                                   create_transl=False)
         self.name, self.source = name, source
         self.num_betas = self.smpl.num_betas
         self.faces = np.asarray(arrays["f"], dtype=np.int64)
