@@ -112,3 +112,13 @@ def test_correspond_two_scans(tmp_path):
     truth = bodies[1].vertices[scans[0].vertex_of_point[valid]]
     err = np.linalg.norm(scans[1].points[m["a_to_b"][valid]] - truth, axis=1).mean()
     assert err < 0.08, f"pairwise error {err * 100:.1f} cm"
+
+
+def test_evaluate_prints_the_ablation_as_json():
+    proc = run("evaluate", "--scans", "2", "--kinds", "clean", "--device", "cpu", "--json", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    row = report["kinds"]["clean"]
+    assert set(row["vertex_error_cm"]) == {"backbone", "nficp", "fit", "refine"}
+    assert row["vertex_error_cm"]["refine"] < row["vertex_error_cm"]["backbone"]
+    assert 0 <= row["corr_pct"]["5%"] <= 100 and row["pairwise_error_cm"] > 0
