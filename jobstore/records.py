@@ -84,6 +84,7 @@ class Job:
     checkpoint_id: str | None = None
     worker: str | None = None
     files_deleted: bool = False
+    principal: str = ""  # who submitted it (a hash of their API key, or of their address without auth)
 
     @property
     def terminal(self) -> bool:
@@ -118,6 +119,7 @@ class Job:
             checkpoint_id=h.get("checkpoint_id") or None,
             worker=h.get("worker") or None,
             files_deleted=h.get("files_deleted") == "1",
+            principal=h.get("principal") or "",
         )
 
 
@@ -157,22 +159,35 @@ class JobStore:
     # --- jobs ----------------------------------------------------------------------------------------
     def create(self, job_id: str, kind: str, *, options: dict, inputs: list, batch_id: str | None = None,
                principal: str = "") -> Job:
+        return self.create_many([dict(job_id=job_id, kind=kind, options=options, inputs=inputs,
+                                      batch_id=batch_id, principal=principal)])[0]
+
+    def create_many(self, specs: list[dict[str, Any]]) -> list[Job]:
+        """Write new queued records (each spec: job_id, kind, options, inputs, batch_id?, principal?) in one
+        transaction, each also in the outbox until its message is known to be sent. The returned jobs
+        are built from what was written, not read back: a submit pays one round trip, not two."""
         now = time.time()
-        fields = {
-            "id": job_id, "kind": kind, "status": QUEUED, "created_at": now, "updated_at": now,
-            "attempts": 0, "options": options, "inputs": inputs, "progress": {}, "batch_id": batch_id,
-            "principal": principal,
-        }
         pipe = self.r.pipeline(transaction=True)
-        pipe.hset(self.k("job", job_id), mapping=_encode(fields))
-        pipe.sadd(self.k("status", QUEUED), job_id)
-        pipe.zadd(self.k("outbox"), {job_id: now})
+        jobs = []
+        for spec in specs:
+            job_id = spec["job_id"]
+            fields = _encode({
+                "id": job_id, "kind": spec["kind"], "status": QUEUED, "created_at": now, "updated_at": now,
+                "attempts": 0, "options": spec["options"], "inputs": spec["inputs"], "progress": {},
+                "batch_id": spec.get("batch_id"), "principal": spec.get("principal", ""),
+            })
+            pipe.hset(self.k("job", job_id), mapping=fields)
+            pipe.sadd(self.k("status", QUEUED), job_id)
+            pipe.zadd(self.k("outbox"), {job_id: now})
+            jobs.append(Job.from_hash(fields))
         pipe.execute()
-        return self.get(job_id)  # type: ignore[return-value]
+        return jobs
 
     # --- outbox: record written, message maybe not sent --------------------------------------------
-    def outbox_done(self, job_id: str) -> None:
-        self.r.zrem(self.k("outbox"), job_id)
+    def outbox_done(self, *job_ids: str, pipe=None) -> None:
+        """The messages of these jobs are sent (``pipe``: queue the command on the caller's pipeline)."""
+        if job_ids:
+            (pipe or self.r).zrem(self.k("outbox"), *job_ids)
 
     def outbox_stale(self, older_than_s: float, limit: int = 500) -> list[str]:
         return list(self.r.zrangebyscore(self.k("outbox"), "-inf", time.time() - older_than_s, start=0,
@@ -241,9 +256,9 @@ class JobStore:
                     "return 0", 1, k, target_id)
 
     # --- batches ---------------------------------------------------------------------------------------
-    def create_batch(self, batch_id: str, job_ids: list[str]) -> None:
+    def create_batch(self, batch_id: str, job_ids: list[str], principal: str = "") -> None:
         self.r.hset(self.k("batch", batch_id), mapping={
-            "id": batch_id, "created_at": str(time.time()), "jobs": json.dumps(job_ids)})
+            "id": batch_id, "created_at": str(time.time()), "jobs": json.dumps(job_ids), "principal": principal})
 
     def get_batch(self, batch_id: str) -> dict | None:
         if not valid_id(batch_id):
@@ -251,7 +266,8 @@ class JobStore:
         h = self.r.hgetall(self.k("batch", batch_id))
         if not h:
             return None
-        return {"id": h["id"], "created_at": float(h["created_at"]), "jobs": json.loads(h["jobs"])}
+        return {"id": h["id"], "created_at": float(h["created_at"]), "jobs": json.loads(h["jobs"]),
+                "principal": h.get("principal", "")}
 
     def get_many(self, job_ids: list[str]) -> list[Job | None]:
         pipe = self.r.pipeline(transaction=False)

@@ -40,7 +40,6 @@ class Settings(BaseSettings):
     max_points: int = Field(2_000_000, gt=0, description="Cap on the points (vertices) of one scan.")
     min_points: int = Field(100, gt=0, description="Fewest points a scan may have.")
     max_batch_files: int = Field(64, gt=0, description="Most scans in one batch.")
-    upload_chunk_bytes: int = Field(1 << 20, gt=0, description="Chunk size uploads are written to disk with.")
     readiness_cache_seconds: float = Field(3.0, ge=0, description="How long /readyz reuses its last check.")
 
     # --- workers -----------------------------------------------------------------------------------

@@ -44,8 +44,9 @@ class Telemetry:
         return {s: {k: float(v) for k, v in h.items()} for s, h in zip(stages, pipe.execute())}
 
     # --- uploads -------------------------------------------------------------------------------------
-    def add_upload_bytes(self, n: int) -> None:
-        self.r.incrby(self.k("upload_bytes"), int(n))
+    def add_upload_bytes(self, n: int, pipe=None) -> None:
+        """Count accepted upload bytes (``pipe``: queue the command on the caller's pipeline)."""
+        (pipe or self.r).incrby(self.k("upload_bytes"), int(n))
 
     def upload_bytes(self) -> int:
         return int(self.r.get(self.k("upload_bytes")) or 0)

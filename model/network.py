@@ -9,7 +9,7 @@ moving a point by its own predicted offset is a bounded descent step.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch

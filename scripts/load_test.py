@@ -1,11 +1,15 @@
 """Load test of the registration service (plain httpx + asyncio).
 
-Two modes:
+Three modes:
 
-  submit      N concurrent clients (default 20) each upload R scans of ~5 MB (a generated binary PLY point
-              cloud) to POST /v1/jobs; reports submit latency p50/p90/p99/max and failed requests.
-  throughput  submit J small jobs, wait for all of them, report jobs per minute per worker (the worker
-              count is read from /readyz).
+  submit        N concurrent clients (default 20) each upload R scans of ~5 MB (a generated binary PLY
+                point cloud) to POST /v1/jobs; reports submit latency p50/p90/p99/max and failed requests.
+                Closed loop by default (each client sends its next upload when the last is answered);
+                ``--interval S``: each client starts an upload every S seconds instead (paced clients).
+  throughput    submit J small jobs, wait for all of them, report jobs per minute per worker (the worker
+                count is read from /readyz).
+  floor-server  serve the least a server can do with an upload (write the body to a file, answer 202)
+                under the same uvicorn as the service: ``submit`` against it gives this machine's floor.
 
   python scripts/load_test.py submit --url http://127.0.0.1:8000 --clients 20 --requests 5 --mb 5
   python scripts/load_test.py throughput --url http://127.0.0.1:8000 --jobs 8 --scan examples/scan.ply
@@ -181,7 +185,12 @@ async def submit_mode(args) -> int:
             return r.status_code, r.content
 
         async def one_client(c: int) -> None:
+            # Paced clients (--interval) start their uploads on a fixed schedule, spread over the interval
+            # so the 20 clients do not fire in step; an upload that runs late delays only that client.
+            start = time.perf_counter() + (c / args.clients) * args.interval
             for i in range(args.requests):
+                if args.interval > 0:
+                    await asyncio.sleep(max(0.0, start + i * args.interval - time.perf_counter()))
                 t0 = time.perf_counter()
                 try:
                     status, answer = await post(c)
@@ -207,6 +216,8 @@ async def submit_mode(args) -> int:
                 await client.delete(f"/v1/jobs/{j}")
     out = {
         "mode": "submit", "client": args.client, "clients": args.clients, "requests": args.clients * args.requests,
+        "interval_s": args.interval or None,
+        "offered_per_s": round(args.clients / args.interval, 1) if args.interval > 0 else None,
         "scan_bytes": len(data), "ok": len(lat), "failed": len(failures),
         "p50_ms": round(1000 * pct(lat, 50), 1), "p90_ms": round(1000 * pct(lat, 90), 1),
         "p99_ms": round(1000 * pct(lat, 99), 1), "max_ms": round(1000 * max(lat), 1) if lat else None,
@@ -272,9 +283,57 @@ async def throughput_mode(args) -> int:
     return 1 if pending or failed else 0
 
 
+def make_floor_app(directory: Path):
+    """The least a server can do with an upload: an ASGI app that writes each POSTed body to a file
+    under ``directory`` and answers 202 with an id (DELETE /v1/jobs/{id} removes the file, GET answers
+    200). No multipart parsing, validation, records or queue. Served by the same uvicorn (httptools,
+    uvloop) as the service and measured by the same client, it shows what this machine allows at all."""
+    import secrets
+
+    directory.mkdir(parents=True, exist_ok=True)
+
+    async def app(scope, receive, send):
+        if scope["type"] == "lifespan":
+            while (await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        status, answer = 200, {}
+        fh = None
+        if scope["method"] == "POST":
+            status, answer = 202, {"id": secrets.token_hex(16)}
+            fh = open(directory / answer["id"], "wb", buffering=0)
+        elif scope["method"] == "DELETE":
+            name = scope["path"].rsplit("/", 1)[-1]
+            if len(name) == 32 and name.isalnum():
+                (directory / name).unlink(missing_ok=True)
+        while True:
+            message = await receive()
+            if fh is not None and message.get("body"):
+                fh.write(message["body"])
+            if not message.get("more_body"):
+                break
+        if fh is not None:
+            fh.close()
+        body = json.dumps(answer).encode()
+        await send({"type": "http.response.start", "status": status, "headers": [
+            (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+    return app
+
+
+def floor_server_mode(args) -> int:
+    import uvicorn
+
+    uvicorn.run(make_floor_app(Path(args.dir)), host="127.0.0.1", port=args.port, log_level="warning",
+                access_log=False)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("mode", choices=["submit", "throughput"])
+    p.add_argument("mode", choices=["submit", "throughput", "floor-server"])
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--api-key", default=None)
     p.add_argument("--clients", type=int, default=20)
@@ -283,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--p99-ms", type=float, default=100.0, help="fail if p99 exceeds this (0: no target)")
     p.add_argument("--client", choices=["httpx", "raw"], default="httpx",
                    help="httpx.AsyncClient, or one raw keep-alive socket per client (submit mode)")
+    p.add_argument("--interval", type=float, default=0.0, help="seconds between the starts of one client's "
+                   "uploads (submit mode; 0: closed loop, the next upload as soon as the last is answered)")
     p.add_argument("--pids", default="", help="comma-separated server process ids (children included) whose "
                    "CPU per request to report (submit mode, Linux)")
     p.add_argument("--jobs", type=int, default=8, help="jobs to run (throughput mode)")
@@ -290,7 +351,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--options", default=json.dumps({"refinement": "chamfer"}), help="job options JSON")
     p.add_argument("--timeout", type=float, default=1800)
     p.add_argument("--keep", action="store_true", help="do not delete the jobs created")
+    p.add_argument("--port", type=int, default=8799, help="port of the floor server (floor-server mode)")
+    p.add_argument("--dir", default="data/floor", help="where the floor server writes uploads (floor-server mode)")
     args = p.parse_args(argv)
+    if args.mode == "floor-server":
+        return floor_server_mode(args)
     return asyncio.run(submit_mode(args) if args.mode == "submit" else throughput_mode(args))
 
 

@@ -39,18 +39,31 @@ def view(job: Job) -> JobView:
     )
 
 
-def get_job(state: ServiceState, job_id: str) -> Job:
+def visible_to(state: ServiceState, owner: str, principal: str | None) -> bool:
+    """With API keys configured, a job or batch belongs to the key that created it: any other key sees
+    nothing (404, so ids of other tenants' jobs cannot be probed). Without keys there are no tenants."""
+    if not state.settings.api_key_list or principal is None:
+        return True
+    return owner == principal
+
+
+def get_job(state: ServiceState, job_id: str, principal: str | None = None) -> Job:
     job = state.store.get(job_id)
-    if job is None:
+    if job is None or not visible_to(state, job.principal, principal):
         raise not_found()
     return job
 
 
-def _enqueue(state: ServiceState, job: Job) -> None:
-    task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
-    # Task id = job id, so the broker's message and our record name the same thing.
-    state.producer.send_task(task, args=[job.id], task_id=job.id, queue=state.settings.queue)
-    state.store.outbox_done(job.id)
+def _enqueue(state: ServiceState, jobs: list[Job], upload_bytes: int = 0) -> None:
+    for job in jobs:
+        task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
+        # Task id = job id, so the broker's message and our record name the same thing.
+        state.producer.send_task(task, args=[job.id], task_id=job.id, queue=state.settings.queue)
+    pipe = state.redis.pipeline(transaction=False)  # one round trip for the bookkeeping after the send
+    state.store.outbox_done(*(job.id for job in jobs), pipe=pipe)
+    if upload_bytes:
+        state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
+    pipe.execute()
 
 
 def sweep_outbox(state: ServiceState, older_than_s: float = 60.0) -> list[str]:
@@ -60,7 +73,7 @@ def sweep_outbox(state: ServiceState, older_than_s: float = 60.0) -> list[str]:
     for job_id in state.store.outbox_stale(older_than_s):
         job = state.store.get(job_id)
         if job is not None and job.status == QUEUED:
-            _enqueue(state, job)
+            _enqueue(state, [job])
             sent.append(job_id)
             log.warning("re-sent the message of a job left unsent", extra={"job_id": job_id})
         else:
@@ -80,6 +93,14 @@ def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:
     return points
 
 
+def accept_register_uploads(state: ServiceState, files: list[UploadedFile], options: JobOptions, principal: str,
+                            batch_id: str | None = None, job_ids: list[str] | None = None) -> list[Job]:
+    """Validate uploaded scans, then store, record and enqueue them: all the blocking work of a submit in
+    one call, so a request crosses to the threadpool once."""
+    points = validate_files(state, files)
+    return create_register_jobs(state, files, points, options, principal, batch_id, job_ids)
+
+
 def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
                          options: JobOptions, principal: str, batch_id: str | None = None,
                          job_ids: list[str] | None = None) -> list[Job]:
@@ -87,19 +108,19 @@ def create_register_jobs(state: ServiceState, files: list[UploadedFile], points:
 
     The record exists before the message, so a worker never receives a job it cannot find.
     """
-    jobs = []
     ids = job_ids or [new_id() for _ in files]
     try:
+        specs = []
         for job_id, f, n in zip(ids, files, points):
             move_into(f.tmp_path, state.artifacts.scan_path(job_id, f.file_type, create=True))
             inputs = [{"slot": "scan", "file_type": f.file_type, "bytes": f.size, "points": n,
                        "filename": f.filename}]
-            jobs.append(state.store.create(job_id, KIND_REGISTER, options=options.engine_options(),
-                                           inputs=inputs, batch_id=batch_id, principal=principal))
+            specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.engine_options(),
+                              inputs=inputs, batch_id=batch_id, principal=principal))
+        jobs = state.store.create_many(specs)
         if batch_id:
-            state.store.create_batch(batch_id, ids)
-        for job in jobs:
-            _enqueue(state, job)
+            state.store.create_batch(batch_id, ids, principal=principal)
+        _enqueue(state, jobs, upload_bytes=sum(f.size for f in files))
     except BaseException:
         _undo(state, ids)
         raise
@@ -128,7 +149,7 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
         side = sides[slot]
         if isinstance(side, str):
             src = state.store.get(side)
-            if src is None:
+            if src is None or not visible_to(state, src.principal, principal):
                 raise APIError(404, "not_found", f"no such job {side!r} ({slot})")
             if src.kind != KIND_REGISTER or src.status != SUCCEEDED or src.files_deleted:
                 raise APIError(409, "not_ready", f"job {side} ({slot}) is not a finished registration "
@@ -151,7 +172,7 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
     try:
         job = state.store.create(job_id, KIND_CORRESPONDENCE, options=options.engine_options(), inputs=inputs,
                                  principal=principal)
-        _enqueue(state, job)
+        _enqueue(state, [job], upload_bytes=sum(s.size for s in sides.values() if not isinstance(s, str)))
     except BaseException:
         _undo(state, [job_id])
         raise
@@ -159,9 +180,9 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
     return job
 
 
-def cancel(state: ServiceState, job_id: str) -> Job:
+def cancel(state: ServiceState, job_id: str, principal: str | None = None) -> Job:
     """Cancel a queued or running job (its worker stops at the next stage) and delete its files."""
-    job = get_job(state, job_id)
+    job = get_job(state, job_id, principal)
     if not job.terminal:
         state.store.transition(job.id, CANCELED, allowed_from=(QUEUED, RUNNING),
                                error={"code": "canceled", "message": "canceled by the client"})
@@ -171,8 +192,8 @@ def cancel(state: ServiceState, job_id: str) -> Job:
     return get_job(state, job_id)
 
 
-def artifact_file(state: ServiceState, job_id: str, name: str) -> Path:
-    job = get_job(state, job_id)
+def artifact_file(state: ServiceState, job_id: str, name: str, principal: str | None = None) -> Path:
+    job = get_job(state, job_id, principal)
     if name in ("mesh", "correspondences") and job.kind != KIND_REGISTER:
         raise APIError(404, "not_found", f"a {job.kind} job has no {name}")
     if name == "matches" and job.kind != KIND_CORRESPONDENCE:
@@ -188,9 +209,9 @@ def artifact_file(state: ServiceState, job_id: str, name: str) -> Path:
     return path
 
 
-def batch_view(state: ServiceState, batch_id: str) -> BatchView:
+def batch_view(state: ServiceState, batch_id: str, principal: str | None = None) -> BatchView:
     batch = state.store.get_batch(batch_id)
-    if batch is None:
+    if batch is None or not visible_to(state, batch.get("principal", ""), principal):
         raise not_found("batch")
     jobs = [j for j in state.store.get_many(batch["jobs"]) if j is not None]
     counts = {s: 0 for s in STATUSES}

@@ -4,7 +4,8 @@ counted on the bytes actually received (413) and the type decided from the part'
 by job id and type only. Validation of the content (``model.scan_io``) happens after the upload.
 
 Cost per upload, kept small because every submit pays it: each chunk uvicorn hands over (~256 KB) is
-written to the file from a memoryview of the chunk (no copy of the upload in Python), and the file is
+written to an unbuffered file from a memoryview of the chunk (no copy of the upload in Python, not even
+into a write buffer), and the file is
 then checked in place (``model.scan_io.check_scan_file``: a memory map, numpy views, no parse into
 float64), in the threadpool so the event loop keeps reading other uploads meanwhile.
 """
@@ -70,8 +71,7 @@ def display_name(filename: str | None) -> str | None:
 
 
 async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[str], text_fields: set[str],
-                          max_files: int, max_file_bytes: int, max_total_bytes: int,
-                          chunk_bytes: int) -> ParsedForm:
+                          max_files: int, max_file_bytes: int, max_total_bytes: int) -> ParsedForm:
     ctype, params = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or not params.get(b"boundary"):
         raise APIError(415, "unsupported_media_type", "send the scan as multipart/form-data")
@@ -113,7 +113,7 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
                               filename=display_name(fname))
             form.files.append(up)
             state["cur"] = up
-            state["fh"] = open(up.tmp_path, "wb", buffering=chunk_bytes)
+            state["fh"] = open(up.tmp_path, "wb", buffering=0)  # raw: each chunk goes to the kernel as is
         elif name in text_fields and filename is None:
             state["text"] = name
             form.fields[name] = ""
@@ -127,7 +127,7 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
             up.size += n
             if up.size > max_file_bytes:
                 raise APIError(413, "too_large", f"{up.field} exceeds the limit of {max_file_bytes} bytes")
-            state["fh"].write(memoryview(data)[start:end])  # no copy of the chunk
+            _write_all(state["fh"], memoryview(data)[start:end])  # no copy of the chunk in Python
         elif state["text"] is not None:
             v = form.fields[state["text"]]
             if len(v) + n > MAX_TEXT_FIELD_BYTES:
@@ -161,6 +161,15 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
         raise APIError(400, "bad_request", f"malformed multipart body: {e}") from None
     _close(state)
     return form
+
+
+def _write_all(fh, view: memoryview) -> None:
+    """A raw file's write may take fewer bytes than given (a signal, a full disk); finish the chunk."""
+    while view:
+        n = fh.write(view)
+        if not n:
+            raise OSError("the upload could not be written to storage")
+        view = view[n:]
 
 
 def _close(state: dict) -> None:

@@ -5,11 +5,13 @@ from __future__ import annotations
 from typing import Callable
 
 from fastapi import Request
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from ..errors import APIError
+from ..jobs import view
 from ..state import ServiceState
-from ..uploads import ParsedForm, parse_multipart
+from ..uploads import parse_multipart
 
 # While an upload is in flight its key is held briefly; once the job exists the key lasts a day.
 _RESERVE_S, _KEEP_S = 300, 86400
@@ -35,7 +37,7 @@ def multipart_form(state: ServiceState, request: Request, *, file_fields: set[st
     return parse_multipart(
         request, incoming=state.artifacts.root / "incoming", file_fields=file_fields, text_fields=text_fields,
         max_files=max_files, max_file_bytes=s.max_upload_bytes,
-        max_total_bytes=s.max_upload_bytes * max_files + 1_000_000, chunk_bytes=s.upload_chunk_bytes)
+        max_total_bytes=s.max_upload_bytes * max_files + 1_000_000)
 
 
 async def with_idempotency(state: ServiceState, request: Request, principal: str, target_id: str,
@@ -59,5 +61,20 @@ async def with_idempotency(state: ServiceState, request: Request, principal: str
     return out
 
 
-def record_upload(state: ServiceState, form: ParsedForm) -> None:
-    state.telemetry.add_upload_bytes(sum(f.size for f in form.files))
+def caller(request: Request) -> str:
+    """The principal ``require_principal`` (a dependency of every /v1 router) found for this request."""
+    return request.state.principal
+
+
+def accepted(view_model, status_code: int = 202) -> JSONResponse:
+    """A created resource's view, with ``Location`` pointing at it."""
+    return JSONResponse(view_model.model_dump(mode="json"), status_code=status_code,
+                        headers={"Location": view_model.links["self"]})
+
+
+def replay_job(state: ServiceState):
+    """How an idempotent retry of a job-creating request is answered: the job it created."""
+    def replay(existing: str):
+        job = state.store.get(existing)
+        return accepted(view(job)) if job else None
+    return replay

@@ -1,17 +1,16 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from jobstore import new_id
 
 from ..auth import require_principal
 from ..errors import APIError
-from ..jobs import batch_view, create_register_jobs, validate_files
+from ..jobs import accept_register_uploads, batch_view
 from ..schemas import BatchView
 from ..uploads import parse_options
-from ._upload import multipart_form, record_upload, svc, with_idempotency
+from ._upload import accepted, caller, multipart_form, svc, with_idempotency
 from .jobs import ERRORS
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"], dependencies=[Depends(require_principal)])
@@ -30,10 +29,6 @@ BATCH_BODY = {
 }
 
 
-def _accepted(b: BatchView) -> JSONResponse:
-    return JSONResponse(b.model_dump(mode="json"), status_code=202, headers={"Location": b.links["self"]})
-
-
 @router.post("", status_code=202, response_model=BatchView, responses=ERRORS, openapi_extra=BATCH_BODY,
              summary="Submit many scans at once: all are valid and queued, or none is")
 async def submit_batch(request: Request, principal: str = Depends(require_principal)):
@@ -42,7 +37,7 @@ async def submit_batch(request: Request, principal: str = Depends(require_princi
 
     def replay(existing: str):
         try:
-            return _accepted(batch_view(state, existing))
+            return accepted(batch_view(state, existing, principal))
         except APIError:
             return None
 
@@ -53,18 +48,15 @@ async def submit_batch(request: Request, principal: str = Depends(require_princi
             if not form.files:
                 raise APIError(400, "bad_request", "at least one multipart field 'scan' (a file) is required")
             options = parse_options(form.fields.get("options"))
-            points = await run_in_threadpool(validate_files, state, form.files)
-            await run_in_threadpool(create_register_jobs, state, form.files, points, options, principal,
-                                    batch_id)
+            await run_in_threadpool(accept_register_uploads, state, form.files, options, principal, batch_id)
         except BaseException:
             form.discard()
             raise
-        await run_in_threadpool(record_upload, state, form)
-        return _accepted(await run_in_threadpool(batch_view, state, batch_id))
+        return accepted(await run_in_threadpool(batch_view, state, batch_id, principal))
 
     return await with_idempotency(state, request, principal, batch_id, replay, work)
 
 
 @router.get("/{batch_id}", response_model=BatchView, responses=ERRORS, summary="A batch and its jobs")
 def get(batch_id: str, request: Request):
-    return batch_view(svc(request), batch_id)
+    return batch_view(svc(request), batch_id, caller(request))

@@ -3,7 +3,6 @@ from __future__ import annotations
 import json
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
@@ -11,10 +10,10 @@ from jobstore import new_id, valid_id
 
 from ..auth import require_principal
 from ..errors import APIError
-from ..jobs import create_correspondence, get_job, validate_files, view
+from ..jobs import create_correspondence, validate_files, view
 from ..schemas import CorrespondenceFromJobs, JobView
 from ..uploads import options_from_obj, parse_options
-from ._upload import multipart_form, record_upload, svc, with_idempotency
+from ._upload import accepted, multipart_form, replay_job, svc, with_idempotency
 from .jobs import ERRORS
 
 router = APIRouter(prefix="/v1/correspondences", tags=["correspondences"],
@@ -39,10 +38,6 @@ BODY = {
 }
 
 
-def _accepted(v: JobView) -> JSONResponse:
-    return JSONResponse(v.model_dump(mode="json"), status_code=202, headers={"Location": v.links["self"]})
-
-
 def _job_ref(value: str, slot: str) -> str:
     value = value.strip()
     if not valid_id(value):
@@ -56,10 +51,6 @@ async def submit_correspondence(request: Request, principal: str = Depends(requi
     state = svc(request)
     job_id = new_id()
 
-    def replay(existing: str):
-        job = state.store.get(existing)
-        return _accepted(view(job)) if job else None
-
     async def from_json():
         raw = await request.body()
         if len(raw) > 64 * 1024:
@@ -71,7 +62,7 @@ async def submit_correspondence(request: Request, principal: str = Depends(requi
         options = options_from_obj(body.options.model_dump(exclude_none=True) if body.options else None)
         sides = {"scan_a": _job_ref(body.job_a, "job_a"), "scan_b": _job_ref(body.job_b, "job_b")}
         job = await run_in_threadpool(create_correspondence, state, sides, {}, options, principal, job_id)
-        return _accepted(view(job))
+        return accepted(view(job))
 
     async def from_form():
         form = await multipart_form(state, request, file_fields={"scan_a", "scan_b"},
@@ -99,8 +90,8 @@ async def submit_correspondence(request: Request, principal: str = Depends(requi
         except BaseException:
             form.discard()
             raise
-        await run_in_threadpool(record_upload, state, form)
-        return _accepted(view(job))
+        return accepted(view(job))
 
     is_json = request.headers.get("content-type", "").split(";")[0].strip().lower() == "application/json"
-    return await with_idempotency(state, request, principal, job_id, replay, from_json if is_json else from_form)
+    return await with_idempotency(state, request, principal, job_id, replay_job(state),
+                                 from_json if is_json else from_form)

@@ -1,17 +1,17 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from jobstore import new_id
 
 from ..auth import require_principal
 from ..errors import APIError
-from ..jobs import artifact_file, cancel, create_register_jobs, get_job, validate_files, view
+from ..jobs import accept_register_uploads, artifact_file, cancel, get_job, view
 from ..schemas import ErrorResponse, JobView
 from ..uploads import parse_options
-from ._upload import multipart_form, record_upload, svc, with_idempotency
+from ._upload import accepted, caller, multipart_form, replay_job, svc, with_idempotency
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_principal)])
 
@@ -31,20 +31,11 @@ UPLOAD_BODY = {
 }
 
 
-def _accepted(job_view: JobView) -> JSONResponse:
-    return JSONResponse(job_view.model_dump(mode="json"), status_code=202,
-                        headers={"Location": job_view.links["self"]})
-
-
 @router.post("", status_code=202, response_model=JobView, responses=ERRORS, openapi_extra=UPLOAD_BODY,
              summary="Submit a scan for registration")
 async def submit_job(request: Request, principal: str = Depends(require_principal)):
     state = svc(request)
     job_id = new_id()
-
-    def replay(existing: str):
-        job = state.store.get(existing)
-        return _accepted(view(job)) if job else None
 
     async def work():
         form = await multipart_form(state, request, file_fields={"scan"}, text_fields={"options"}, max_files=1)
@@ -52,30 +43,29 @@ async def submit_job(request: Request, principal: str = Depends(require_principa
             if not form.files:
                 raise APIError(400, "bad_request", "the multipart field 'scan' (a file) is required")
             options = parse_options(form.fields.get("options"))
-            points = await run_in_threadpool(validate_files, state, form.files)
-            jobs = await run_in_threadpool(create_register_jobs, state, form.files, points, options, principal,
+            jobs = await run_in_threadpool(accept_register_uploads, state, form.files, options, principal,
                                            None, [job_id])
         except BaseException:
             form.discard()
             raise
-        await run_in_threadpool(record_upload, state, form)
-        return _accepted(view(jobs[0]))
+        return accepted(view(jobs[0]))
 
-    return await with_idempotency(state, request, principal, job_id, replay, work)
+    return await with_idempotency(state, request, principal, job_id, replay_job(state), work)
 
 
 @router.get("/{job_id}", response_model=JobView, responses=ERRORS, summary="Status, progress and error")
 def get(job_id: str, request: Request):
-    return view(get_job(svc(request), job_id))
+    return view(get_job(svc(request), job_id, caller(request)))
 
 
 @router.delete("/{job_id}", response_model=JobView, responses=ERRORS, summary="Cancel and delete files")
 def delete(job_id: str, request: Request):
-    return view(cancel(svc(request), job_id))
+    return view(cancel(svc(request), job_id, caller(request)))
 
 
 def _file(request: Request, job_id: str, name: str, media_type: str, filename: str) -> FileResponse:
-    return FileResponse(artifact_file(svc(request), job_id, name), media_type=media_type, filename=filename)
+    return FileResponse(artifact_file(svc(request), job_id, name, caller(request)), media_type=media_type,
+                        filename=filename)
 
 
 @router.get("/{job_id}/result", responses={**ERRORS, 200: {"content": {"application/json": {}}}},

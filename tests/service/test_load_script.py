@@ -57,3 +57,46 @@ def test_submit_mode_fails_on_refused_requests_and_missed_target(env, capsys) ->
     rc = lt.main(["submit", "--url", small, "--clients", "2", "--requests", "1", "--mb", "0.05", "--p99-ms", "0"])
     captured = capsys.readouterr()
     assert rc == 1 and json.loads(captured.out)["failed"] == 2 and "413" in captured.err
+
+
+def test_paced_clients_against_the_floor_server(tmp_path, capsys) -> None:
+    """The floor server stores what it is sent and forgets it on DELETE; paced clients keep their schedule."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    store = tmp_path / "floor"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "load_test.py"), "floor-server",
+                             "--port", str(port), "--dir", str(store)])
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if httpx.get(url + "/healthz").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline and proc.poll() is None, "floor server did not start"
+            time.sleep(0.2)
+        lt = _load_script()
+        t0 = time.perf_counter()
+        rc = lt.main(["submit", "--url", url, "--clients", "2", "--requests", "3", "--mb", "0.05", "--p99-ms", "0",
+                      "--client", "raw", "--interval", "0.2", "--keep"])
+        wall = time.perf_counter() - t0
+        out = json.loads(capsys.readouterr().out)
+        assert rc == 0 and (out["ok"], out["failed"]) == (6, 0), out
+        assert out["offered_per_s"] == 10.0 and wall >= 0.4  # three starts 0.2 s apart per client
+        kept = sorted(store.iterdir())
+        sizes = {f.stat().st_size for f in kept}  # the whole multipart body of each upload, as sent
+        assert len(kept) == 6 and len(sizes) == 1 and sizes.pop() > int(0.05 * 1_000_000 / 12) * 12
+        for f in kept:
+            assert httpx.delete(f"{url}/v1/jobs/{f.name}").status_code == 200
+        assert not list(store.iterdir())
+    finally:
+        proc.terminate()
+        proc.wait(10)

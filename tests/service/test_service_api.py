@@ -252,6 +252,31 @@ def test_every_v1_route_needs_a_key_when_configured(make_client):
     assert client.get("/metrics").status_code == 200
 
 
+def test_jobs_and_batches_are_private_to_the_key_that_made_them(make_client, env):
+    client = make_client(api_keys="alice,bob")
+    alice, bob = {"X-API-Key": "alice"}, {"X-API-Key": "bob"}
+    job = submit(client, headers=alice).json()["id"]
+    batch = client.post("/v1/batches", files=[("scan", ("s.ply", PLY))], headers=alice).json()["id"]
+    assert client.get(f"/v1/jobs/{job}", headers=alice).status_code == 200
+    assert client.get(f"/v1/batches/{batch}", headers=alice).status_code == 200
+    # another tenant cannot see, fetch, cancel or reuse them: 404, as for an id that does not exist
+    for method, path in [("get", f"/v1/jobs/{job}"), ("get", f"/v1/jobs/{job}/result"),
+                         ("get", f"/v1/jobs/{job}/mesh"), ("delete", f"/v1/jobs/{job}"),
+                         ("get", f"/v1/batches/{batch}")]:
+        r = getattr(client, method)(path, headers=bob)
+        assert r.status_code == 404 and error_of(r)["code"] == "not_found", (method, path, r.status_code)
+    r = client.post("/v1/correspondences", json={"job_a": job, "job_b": job}, headers=bob)
+    assert r.status_code == 404
+    # bob's DELETE did nothing: the job is still queued and its scan still stored
+    assert client.get(f"/v1/jobs/{job}", headers=alice).json()["status"] == "queued"
+    assert list((env.data_dir / "jobs" / job).glob("scan.*"))
+    # the same Idempotency-Key under two keys names two jobs
+    h = {"Idempotency-Key": "shared"}
+    a = submit(client, headers={**alice, **h}).json()["id"]
+    b = submit(client, headers={**bob, **h}).json()["id"]
+    assert a != b and client.get(f"/v1/jobs/{b}", headers=bob).status_code == 200
+
+
 def test_rate_limit_per_key(make_client):
     client = make_client(api_keys="a,b", rate_limit_per_minute=5)
     jid = "0" * 32
