@@ -9,6 +9,7 @@ Layout, all under ``<prefix>:``:
 - ``lease:<id>``           string with TTL: which worker delivery is running a job right now
 - ``outbox``               sorted set: jobs whose record exists but whose message is not known to be
                            sent yet (by time); an API that died in between leaves them for a sweep
+- ``finished``             sorted set: terminal jobs by the time they ended, for the retention sweep
 
 Status changes go through one Lua script so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
@@ -33,9 +34,10 @@ KIND_REGISTER, KIND_CORRESPONDENCE = "register", "correspondence"
 _ID_RE = re.compile(r"^[0-9a-f]{32}$")
 _JSON_FIELDS = ("options", "inputs", "progress", "error", "result", "timings")
 
-# KEYS[1] job hash, KEYS[2] status-set prefix; ARGV[1] new status, ARGV[2] JSON list of allowed current
-# statuses (empty list = any), ARGV[3] JSON object of extra fields. Returns 1 if moved, 0 if refused,
-# -1 if the job does not exist.
+# KEYS[1] job hash, KEYS[2] status-set prefix, KEYS[3] finished zset; ARGV[1] new status, ARGV[2] JSON
+# list of allowed current statuses (empty list = any), ARGV[3] JSON object of extra fields, ARGV[4] the
+# time, when the new status is terminal ('' otherwise). Returns 1 if moved, 0 if refused, -1 if the job
+# does not exist.
 _TRANSITION = """
 local cur = redis.call('HGET', KEYS[1], 'status')
 if not cur then return -1 end
@@ -51,6 +53,7 @@ redis.call('HSET', KEYS[1], 'status', ARGV[1])
 local id = redis.call('HGET', KEYS[1], 'id')
 redis.call('SREM', KEYS[2] .. cur, id)
 redis.call('SADD', KEYS[2] .. ARGV[1], id)
+if ARGV[4] ~= '' then redis.call('ZADD', KEYS[3], ARGV[4], id) end
 return 1
 """
 
@@ -208,17 +211,23 @@ class JobStore:
         self.r.hset(self.k("job", job_id), mapping=_encode(fields))
 
     def transition(self, job_id: str, to: str, allowed_from: Iterable[str] = (), **fields: Any) -> int:
-        fields["updated_at"] = time.time()
+        now = fields["updated_at"] = time.time()
         return int(self._transition(
-            keys=[self.k("job", job_id), self.k("status", "")],
-            args=[to, json.dumps(list(allowed_from)), json.dumps(_encode(fields))],
+            keys=[self.k("job", job_id), self.k("status", ""), self.k("finished")],
+            args=[to, json.dumps(list(allowed_from)), json.dumps(_encode(fields)),
+                  repr(now) if to in TERMINAL else ""],
         ))
+
+    def finished_before(self, t: float, limit: int = 500) -> list[str]:
+        """Ids of jobs that ended (succeeded, failed, canceled) before time ``t``, oldest first."""
+        return list(self.r.zrangebyscore(self.k("finished"), "-inf", t, start=0, num=limit))
 
     def delete(self, job_id: str) -> None:
         status = self.status(job_id)
         pipe = self.r.pipeline(transaction=True)
         pipe.delete(self.k("job", job_id))
         pipe.zrem(self.k("outbox"), job_id)
+        pipe.zrem(self.k("finished"), job_id)
         if status:
             pipe.srem(self.k("status", status), job_id)
         pipe.execute()
@@ -268,6 +277,14 @@ class JobStore:
             return None
         return {"id": h["id"], "created_at": float(h["created_at"]), "jobs": json.loads(h["jobs"]),
                 "principal": h.get("principal", "")}
+
+    def delete_batch_if_empty(self, batch_id: str) -> bool:
+        """Remove a batch record once none of its jobs is left (they expired or were deleted)."""
+        batch = self.get_batch(batch_id)
+        if batch is None or any(j is not None for j in self.get_many(batch["jobs"])):
+            return False
+        self.r.delete(self.k("batch", batch_id))
+        return True
 
     def get_many(self, job_ids: list[str]) -> list[Job | None]:
         pipe = self.r.pipeline(transaction=False)

@@ -40,6 +40,9 @@ class Settings(BaseSettings):
     max_points: int = Field(2_000_000, gt=0, description="Cap on the points (vertices) of one scan.")
     min_points: int = Field(100, gt=0, description="Fewest points a scan may have.")
     max_batch_files: int = Field(64, gt=0, description="Most scans in one batch.")
+    job_retention_seconds: int = Field(7 * 86400, ge=0, description="Seconds a finished (succeeded, failed "
+                                       "or canceled) job's record and files are kept; then both are deleted "
+                                       "and the job is 404. 0 = keep forever.")
     readiness_cache_seconds: float = Field(3.0, ge=0, description="How long /readyz reuses its last check.")
 
     # --- workers -----------------------------------------------------------------------------------

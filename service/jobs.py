@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNNING, STATUSES, SUCCEEDED,
@@ -79,6 +80,30 @@ def sweep_outbox(state: ServiceState, older_than_s: float = 60.0) -> list[str]:
         else:
             state.store.outbox_done(job_id)
     return sent
+
+
+def expire_finished(state: ServiceState, now: float | None = None) -> list[str]:
+    """Delete the records and files of jobs that ended more than ``job_retention_seconds`` ago, and the
+    records of batches left with no job. Idempotent: every API process may run it (deleting twice is a
+    no-op), and a message still in the broker for a deleted job is skipped by the worker."""
+    keep = state.settings.job_retention_seconds
+    if keep <= 0:
+        return []
+    cutoff = (time.time() if now is None else now) - keep
+    expired, batches = [], set()
+    while ids := state.store.finished_before(cutoff):
+        for job_id in ids:
+            job = state.store.get(job_id)
+            if job is not None and job.batch_id:
+                batches.add(job.batch_id)
+            state.artifacts.delete(job_id)  # files first: a record never points at files already gone
+            state.store.delete(job_id)
+            expired.append(job_id)
+    for batch_id in batches:
+        state.store.delete_batch_if_empty(batch_id)
+    if expired:
+        log.info("expired %d finished jobs", len(expired))
+    return expired
 
 
 def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:

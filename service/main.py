@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import time
 
@@ -36,7 +37,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(_app):
-        task = asyncio.create_task(_outbox_sweeper(state))
+        # Everything loaded so far (FastAPI, pydantic, Celery, numpy, trimesh...) lives as long as the
+        # process: keep it out of the collector's full passes, which otherwise walk those objects and
+        # stall every request in flight for 30-55 ms now and then (measured here under upload load).
+        gc.freeze()
+        task = asyncio.create_task(_housekeeping(state))
         try:
             yield
         finally:
@@ -93,17 +98,19 @@ class AccessLog:
                                        "duration_ms": round(dt * 1000, 1)})
 
 
-async def _outbox_sweeper(state: ServiceState, every_s: float = 30.0) -> None:
-    """Jobs recorded by an API process that died before sending their message get it sent here."""
+async def _housekeeping(state: ServiceState, every_s: float = 30.0) -> None:
+    """Jobs recorded by an API process that died before sending their message get it sent here, and
+    jobs past their retention are deleted (records and files)."""
     from starlette.concurrency import run_in_threadpool
 
-    from .jobs import sweep_outbox
+    from .jobs import expire_finished, sweep_outbox
 
     while True:
-        try:
-            await run_in_threadpool(sweep_outbox, state)
-        except Exception:  # the broker may be down; try again next round
-            log.warning("outbox sweep failed", exc_info=True)
+        for chore in (sweep_outbox, expire_finished):
+            try:
+                await run_in_threadpool(chore, state)
+            except Exception:  # the broker may be down; try again next round
+                log.warning("%s failed", chore.__name__, exc_info=True)
         await asyncio.sleep(every_s)
 
 

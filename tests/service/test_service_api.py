@@ -364,3 +364,39 @@ def test_a_job_whose_message_was_never_sent_is_sent_by_the_sweep(client, env):
     assert sweep_outbox(state, older_than_s=0) == [orphan]
     assert queue_depth(env.redis(), env.settings()) == 2
     assert sweep_outbox(state, older_than_s=0) == [] and job["id"] != orphan
+
+
+def test_finished_jobs_expire_after_the_retention_period(make_client, env):
+    import time
+
+    from service.jobs import expire_finished
+
+    client = make_client(job_retention_seconds=3600)
+    state = client.app.state.svc
+    done = submit(client).json()["id"]
+    waiting = submit(client).json()["id"]
+    files = [("scan", (f"s{i}.ply", PLY)) for i in range(2)]
+    batch = client.post("/v1/batches", files=files).json()
+    # the worker's terminal transitions (succeeded, failed) and a cancel all start the retention clock
+    assert state.store.transition(done, "succeeded", allowed_from=("queued",), finished_at=time.time()) == 1
+    assert state.store.transition(batch["jobs"][0]["id"], "failed", allowed_from=("queued",)) == 1
+    assert client.delete(f"/v1/jobs/{batch['jobs'][1]['id']}").status_code == 200
+    assert expire_finished(state) == []  # nothing is an hour old yet
+    later = time.time() + 3601
+    expired = expire_finished(state, now=later)
+    assert sorted(expired) == sorted([done, batch["jobs"][0]["id"], batch["jobs"][1]["id"]])
+    for gone in expired:
+        r = client.get(f"/v1/jobs/{gone}")
+        assert r.status_code == 404 and error_of(r)["code"] == "not_found"
+        assert not (env.data_dir / "jobs" / gone).exists()
+    assert client.get(f"/v1/batches/{batch['id']}").status_code == 404  # no job left: batch gone too
+    # a job still queued is kept however old, with its scan
+    assert client.get(f"/v1/jobs/{waiting}").json()["status"] == "queued"
+    assert list((env.data_dir / "jobs" / waiting).glob("scan.*"))
+    assert expire_finished(state, now=later) == []  # idempotent
+    # retention 0 keeps everything
+    keep = make_client(job_retention_seconds=0)
+    kept = submit(keep).json()["id"]
+    keep.app.state.svc.store.transition(kept, "succeeded")
+    assert expire_finished(keep.app.state.svc, now=later + 10**9) == []
+    assert keep.get(f"/v1/jobs/{kept}").status_code == 200
