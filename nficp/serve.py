@@ -57,6 +57,10 @@ def _stop(proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
         proc.wait()
 
 
+def _exit_on_sigterm(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def serve_main(host: str = "127.0.0.1", port: int = 8000, workers: int = 1) -> int:
     """API plus a worker on this machine; an embedded Redis unless one is configured.
 
@@ -82,6 +86,10 @@ def serve_main(host: str = "127.0.0.1", port: int = 8000, workers: int = 1) -> i
     try:
         if n_workers > 0:
             worker = _spawn_worker(n_workers)
+        # uvicorn shuts down gracefully on SIGTERM, then restores the previous handler and raises the
+        # signal again: with the default handler that kills this process before the `finally` below,
+        # leaving the worker and the embedded Redis running. As an exception, the cleanup runs.
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
         uvicorn.run("service.main:app", host=host, port=int(port), log_level="warning",
                     timeout_graceful_shutdown=10)
         return 0

@@ -1,18 +1,24 @@
 """Load test of the registration service (plain httpx + asyncio).
 
-Three modes:
+Five modes:
 
   submit        N concurrent clients (default 20) each upload R scans of ~5 MB (a generated binary PLY
                 point cloud) to POST /v1/jobs; reports submit latency p50/p90/p99/max and failed requests.
                 Closed loop by default (each client sends its next upload when the last is answered);
                 ``--interval S``: each client starts an upload every S seconds instead (paced clients).
+  sweep         ``submit`` runs, closed loop and paced (``--intervals``), against the service and the floor
+                server (``--floor-url``), alternating, ``--repeats`` each; prints a markdown table of medians.
   throughput    submit J small jobs, wait for all of them, report jobs per minute per worker (the worker
                 count is read from /readyz).
   floor-server  serve the least a server can do with an upload (write the body to a file, answer 202)
                 under the same uvicorn as the service: ``submit`` against it gives this machine's floor.
+  stalls        watch a process that only sleeps 1 ms at a time and report the gaps over 20 ms: pauses
+                of the machine itself, which no server can hide from its latency percentiles.
 
   python scripts/load_test.py submit --url http://127.0.0.1:8000 --clients 20 --requests 5 --mb 5
   python scripts/load_test.py throughput --url http://127.0.0.1:8000 --jobs 8 --scan examples/scan.ply
+  python scripts/load_test.py floor-server --port 8799 --dir data/floor &
+  python scripts/load_test.py sweep --url http://127.0.0.1:8000 --floor-url http://127.0.0.1:8799 --client raw
 
 Only talks to the URL given (keep it on this machine). Jobs it creates are deleted at the end
 unless --keep. Exit code 1 if any request failed or a latency target (--p99-ms) was missed.
@@ -148,6 +154,15 @@ def pct(xs: list[float], p: float) -> float:
 
 
 async def submit_mode(args) -> int:
+    out, failures = await run_submit(args)
+    print(json.dumps(out, indent=2))
+    for f in failures[:5]:
+        print("failure:", f, file=sys.stderr)
+    return 1 if failures or (args.p99_ms and out["p99_ms"] > args.p99_ms) else 0
+
+
+async def run_submit(args) -> tuple[dict, list[str]]:
+    """One submit run: the figures, and the failures' descriptions."""
     data = make_ply(args.mb)
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
     # One multipart body, encoded by httpx, sent as is by every request (see the module docstring).
@@ -237,10 +252,41 @@ async def submit_mode(args) -> int:
         out["load_average_1m"] = round(os.getloadavg()[0], 2)
     except OSError:
         pass
-    print(json.dumps(out, indent=2))
-    for f in failures[:5]:
-        print("failure:", f, file=sys.stderr)
-    return 1 if failures or (args.p99_ms and out["p99_ms"] > args.p99_ms) else 0
+    return out, failures
+
+
+async def sweep_mode(args) -> int:
+    """Closed-loop and paced runs against the service and, with --floor-url, the floor server, alternating
+    targets run by run so both see the same minutes of this machine; a markdown table of medians."""
+    targets = [("service", args.url, args.pids)] + ([("floor", args.floor_url, args.floor_pids)]
+                                                     if args.floor_url else [])
+    intervals = [float(x) for x in args.intervals.split(",")]
+    rows: dict = {}
+    for interval in intervals:
+        # closed loop: --requests per client; paced: enough uploads for --paced-seconds per client
+        per_client = args.requests if interval == 0 else max(args.requests, int(args.paced_seconds / interval))
+        for rep in range(args.repeats):
+            for name, url, pids in targets:
+                run = argparse.Namespace(**{**vars(args), "url": url, "pids": pids, "interval": interval,
+                                            "requests": per_client})
+                out, failures = await run_submit(run)
+                rows.setdefault((interval, name), []).append(out)
+                print(f"# {name} interval={interval} run {rep + 1}: p50 {out['p50_ms']} p99 {out['p99_ms']} "
+                      f"failed {out['failed']}", file=sys.stderr)
+    print(f"| load ({args.clients} clients, {args.mb:g} MB uploads) | server | uploads/s | p50 ms | "
+          f"p99 ms, median (runs) | failed | server CPU ms/upload |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    worst = 0
+    for (interval, name), outs in rows.items():
+        med = lambda k: statistics.median(o[k] for o in outs if o.get(k) is not None)  # noqa: E731
+        load = "closed loop" if interval == 0 else f"one upload per client every {interval:g} s"
+        cpu = med("server_cpu_ms_per_request") if all("server_cpu_ms_per_request" in o for o in outs) else "-"
+        p99s = ", ".join(f"{o['p99_ms']:g}" for o in outs)
+        failed = sum(o["failed"] for o in outs)
+        worst = max(worst, failed)
+        print(f"| {load} | {name} | {med('requests_per_s'):g} | {med('p50_ms'):g} | {med('p99_ms'):g} ({p99s}) "
+              f"| {failed} | {cpu} |")
+    return 1 if worst else 0
 
 
 async def throughput_mode(args) -> int:
@@ -323,6 +369,24 @@ def make_floor_app(directory: Path):
     return app
 
 
+def stalls_mode(args) -> int:
+    """How often this machine stops running a process that only sleeps 1 ms at a time: the gaps over
+    20 ms in --seconds. Any request in flight across such a gap takes at least that long, whatever the
+    server does, so their size and frequency bound the p99 a service on this machine can show."""
+    gaps, end = [], time.perf_counter() + args.seconds
+    last = time.perf_counter()
+    while last < end:
+        time.sleep(0.001)
+        now = time.perf_counter()
+        if now - last > 0.020:
+            gaps.append(round(1000 * (now - last), 1))
+        last = now
+    print(json.dumps({"mode": "stalls", "seconds": args.seconds, "gaps_over_20ms": len(gaps),
+                      "gaps_over_100ms": sum(g > 100 for g in gaps), "max_gap_ms": max(gaps, default=0.0),
+                      "stalled_share": round(sum(gaps) / 1000 / args.seconds, 4), "gaps_ms": sorted(gaps)}))
+    return 0
+
+
 def floor_server_mode(args) -> int:
     import uvicorn
 
@@ -333,7 +397,7 @@ def floor_server_mode(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("mode", choices=["submit", "throughput", "floor-server"])
+    p.add_argument("mode", choices=["submit", "sweep", "throughput", "floor-server", "stalls"])
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--api-key", default=None)
     p.add_argument("--clients", type=int, default=20)
@@ -351,12 +415,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--options", default=json.dumps({"refinement": "chamfer"}), help="job options JSON")
     p.add_argument("--timeout", type=float, default=1800)
     p.add_argument("--keep", action="store_true", help="do not delete the jobs created")
+    p.add_argument("--floor-url", default="", help="the floor server to compare with (sweep mode)")
+    p.add_argument("--floor-pids", default="", help="the floor server's process ids (sweep mode)")
+    p.add_argument("--intervals", default="0,0.5,1,2", help="comma-separated --interval values (sweep mode)")
+    p.add_argument("--repeats", type=int, default=3, help="runs per load and server (sweep mode)")
+    p.add_argument("--paced-seconds", type=float, default=10.0, help="how long each paced run lasts (sweep mode)")
+    p.add_argument("--seconds", type=float, default=20.0, help="how long to watch (stalls mode)")
     p.add_argument("--port", type=int, default=8799, help="port of the floor server (floor-server mode)")
     p.add_argument("--dir", default="data/floor", help="where the floor server writes uploads (floor-server mode)")
     args = p.parse_args(argv)
     if args.mode == "floor-server":
         return floor_server_mode(args)
-    return asyncio.run(submit_mode(args) if args.mode == "submit" else throughput_mode(args))
+    if args.mode == "stalls":
+        return stalls_mode(args)
+    modes = {"submit": submit_mode, "sweep": sweep_mode, "throughput": throughput_mode}
+    return asyncio.run(modes[args.mode](args))
 
 
 if __name__ == "__main__":

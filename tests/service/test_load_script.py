@@ -97,6 +97,13 @@ def test_paced_clients_against_the_floor_server(tmp_path, capsys) -> None:
         for f in kept:
             assert httpx.delete(f"{url}/v1/jobs/{f.name}").status_code == 200
         assert not list(store.iterdir())
+        # the sweep: closed loop and paced runs against two servers (here the same one), one table
+        rc = lt.main(["sweep", "--url", url, "--floor-url", url, "--clients", "2", "--requests", "2", "--mb", "0.05",
+                      "--client", "raw", "--intervals", "0,0.1", "--repeats", "2", "--paced-seconds", "0.3"])
+        table = capsys.readouterr().out.strip().splitlines()
+        assert rc == 0 and len(table) == 2 + 2 * 2, table  # header, rule, (closed, paced) x (service, floor)
+        assert "closed loop" in table[2] and "every 0.1 s" in table[-1] and table[-1].split("|")[2].strip() == "floor"
+        assert not list(store.iterdir())  # every run deleted what it uploaded
     finally:
         proc.terminate()
         proc.wait(10)

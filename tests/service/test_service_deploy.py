@@ -112,14 +112,16 @@ def test_nficp_serve_with_nothing_configured(tmp_path):
         assert (tmp_path / "data" / "redis" / "appendonly.aof").exists()  # persisted in the data dir
         assert (tmp_path / "data" / "jobs" / fin["id"] / "registered.ply").exists()
     finally:
-        os.killpg(proc.pid, signal.SIGINT)
+        # SIGTERM to `nficp serve` alone (what `docker stop`, systemd or `kill` send), not to its group:
+        # it must stop its worker and its Redis itself
+        proc.send_signal(signal.SIGTERM)
         try:
             rc = proc.wait(60)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             rc = None
         log.close()
-    assert rc is not None, "serve did not stop on SIGINT"
+    assert rc is not None, "serve did not stop on SIGTERM"
     # nothing left behind: the embedded redis-server and the worker stopped with it
     left = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True).stdout.split()
     assert left == [], left
