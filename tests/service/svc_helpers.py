@@ -54,22 +54,13 @@ def blob_points(n: int = 3000, seed: int = 0) -> np.ndarray:
 _BODY_CACHE: dict = {}
 
 
-def engine_checkpoint(tmp: Path) -> str | None:
-    """The shipped checkpoint when it is there (None: the engine's default); otherwise a tiny one trained
-    for one step here, so the service tests run the real pipeline code end to end either way (they test
-    the service, not the engine's accuracy)."""
+def require_shipped_checkpoint() -> None:
+    """The end-to-end tests run the real engine with the checkpoint the repository ships (the worker's
+    default, ``NFICP_CHECKPOINT`` unset): no stand-in network."""
     from model.checkpoint import DEFAULT_CHECKPOINT
 
-    if DEFAULT_CHECKPOINT.exists():
-        return None
-    out = tmp / "ckpt"
-    if not (out / "lvd16.pt").exists():
-        code = ("import torch; torch.set_num_threads(1)\n"
-                "from model.network import NetworkConfig\nfrom model.train import train\n"
-                f"train({str(out)!r}, steps=1, batch=1, cfg=NetworkConfig(grid=16, stages=(8, 16), trunk=32, "
-                "head=16), num_queries=100, log_every=1, save_every=1, device='cpu')\n")
-        subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, timeout=600)
-    return str(out / "lvd16.pt")
+    assert DEFAULT_CHECKPOINT.exists(), (
+        f"{DEFAULT_CHECKPOINT} is missing: it is produced by `nficp train` (model/checkpoints/MODEL_CARD.md)")
 
 
 def body_scan_bytes(seed: int = 0, n_points: int = 4000) -> bytes:

@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from jobstore.settings import Settings
-from svc_helpers import ROOT, body_scan_bytes, engine_checkpoint, free_port, needs_pipeline, wait_status
+from svc_helpers import ROOT, body_scan_bytes, require_shipped_checkpoint, free_port, needs_pipeline, wait_status
 
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
@@ -79,13 +79,11 @@ def test_dockerfile_mirrors_the_readme_setup():
 @pytest.mark.timeout(400)
 def test_nficp_serve_with_nothing_configured(tmp_path):
     """The one-command default: no REDIS_URL, so an embedded Redis; API and worker; then a clean stop."""
-    ckpt = engine_checkpoint(tmp_path)
+    require_shipped_checkpoint()
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("NFICP_") and k != "REDIS_URL"}
     env.update(NFICP_DATA_DIR=str(tmp_path / "data"), NFICP_DEVICE="cpu", NFICP_HEARTBEAT_SECONDS="1",
                NFICP_READINESS_CACHE_SECONDS="0.5", OMP_NUM_THREADS="1")
-    if ckpt:
-        env["NFICP_CHECKPOINT"] = ckpt
     code = f"from nficp.serve import serve_main; raise SystemExit(serve_main('127.0.0.1', {port}))"
     log = open(tmp_path / "serve.log", "wb")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,

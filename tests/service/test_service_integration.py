@@ -16,7 +16,7 @@ import pytest
 
 from jobstore import JobStore, new_id
 from jobstore.queue import REGISTER_TASK, make_producer
-from svc_helpers import Env, body_scan_bytes, engine_checkpoint, needs_pipeline, wait_status
+from svc_helpers import Env, body_scan_bytes, require_shipped_checkpoint, needs_pipeline, wait_status
 
 pytestmark = [needs_pipeline, pytest.mark.timeout(600)]
 
@@ -29,9 +29,8 @@ VISIBILITY = int(os.environ.get("NFICP_TEST_VISIBILITY", "60"))
 
 @pytest.fixture(scope="module")
 def live(redis_url, tmp_path_factory):
-    ckpt = engine_checkpoint(tmp_path_factory.mktemp("engine"))
-    extra = {"NFICP_CHECKPOINT": ckpt} if ckpt else {}
-    env = Env(redis_url, tmp_path_factory.mktemp("live"), **extra, NFICP_VISIBILITY_TIMEOUT=VISIBILITY,
+    require_shipped_checkpoint()
+    env = Env(redis_url, tmp_path_factory.mktemp("live"), NFICP_VISIBILITY_TIMEOUT=VISIBILITY,
               NFICP_TASK_TIME_LIMIT=VISIBILITY - 5, NFICP_TASK_SOFT_TIME_LIMIT=VISIBILITY - 8,
               NFICP_UNACKED_RESTORE_INTERVAL=1, NFICP_MAX_ATTEMPTS=3)
     worker = env.start_worker()
