@@ -259,6 +259,18 @@ class JobStore:
             return None
         return self.r.get(k)
 
+    def reclaim_idempotency(self, scope: str, key: str, old_id: str, target_id: str, ttl_s: int,
+                            settled_after_s: int) -> bool:
+        """Point ``key`` at ``target_id`` instead of ``old_id``, but only if the key is settled (its TTL was
+        extended past ``settled_after_s`` once ``old_id`` was created) and still names ``old_id``: the caller
+        found ``old_id`` gone (expired), so a retry is a new request. A key still reserved for a request in
+        flight is left alone."""
+        k = self.k("idem", scope, key)
+        return bool(self.r.eval(
+            "if redis.call('GET', KEYS[1]) == ARGV[1] and redis.call('TTL', KEYS[1]) > tonumber(ARGV[4]) then "
+            "redis.call('SET', KEYS[1], ARGV[2], 'EX', ARGV[3]) return 1 end return 0",
+            1, k, old_id, target_id, int(ttl_s), int(settled_after_s)))
+
     def release_idempotency(self, scope: str, key: str, target_id: str) -> None:
         k = self.k("idem", scope, key)
         self.r.eval("if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end "

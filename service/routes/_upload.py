@@ -49,9 +49,13 @@ async def with_idempotency(state: ServiceState, request: Request, principal: str
     existing = await run_in_threadpool(state.store.reserve_idempotency, principal, key, target_id, _RESERVE_S)
     if existing is not None:
         found = await run_in_threadpool(replay, existing)
-        if found is None:
+        if found is not None:
+            return found
+        # Nothing to replay: either the first request is still in flight, or what it created has since
+        # expired (retention), in which case the key is free again and this request goes ahead.
+        if not await run_in_threadpool(state.store.reclaim_idempotency, principal, key, existing, target_id,
+                                       _RESERVE_S, _RESERVE_S):
             raise APIError(409, "in_progress", "a request with this Idempotency-Key is still being handled")
-        return found
     try:
         out = await work()
     except BaseException:

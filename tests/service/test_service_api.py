@@ -175,6 +175,17 @@ def test_idempotency_key_returns_the_same_job(client, env):
     assert bad.status_code == 422
     good = submit(client, headers={"Idempotency-Key": "capture-44"})
     assert good.status_code == 202
+    # a key whose first request is still in flight (reserved, nothing created yet): 409, and it stays so
+    from types import SimpleNamespace
+
+    from service.auth import principal_of
+
+    # the principal of a request from the test client (what principal_of reads of it)
+    caller = principal_of(SimpleNamespace(app=client.app, headers={}, client=SimpleNamespace(host="testclient")))
+    client.app.state.svc.store.reserve_idempotency(caller, "in-flight", "f" * 32, 300)
+    for _ in range(2):
+        r = submit(client, headers={"Idempotency-Key": "in-flight"})
+        assert r.status_code == 409 and error_of(r)["code"] == "in_progress"
 
 
 def test_batch_submission_and_view(client, env):
@@ -373,7 +384,7 @@ def test_finished_jobs_expire_after_the_retention_period(make_client, env):
 
     client = make_client(job_retention_seconds=3600)
     state = client.app.state.svc
-    done = submit(client).json()["id"]
+    done = submit(client, headers={"Idempotency-Key": "scan-7"}).json()["id"]
     waiting = submit(client).json()["id"]
     files = [("scan", (f"s{i}.ply", PLY)) for i in range(2)]
     batch = client.post("/v1/batches", files=files).json()
@@ -394,6 +405,10 @@ def test_finished_jobs_expire_after_the_retention_period(make_client, env):
     assert client.get(f"/v1/jobs/{waiting}").json()["status"] == "queued"
     assert list((env.data_dir / "jobs" / waiting).glob("scan.*"))
     assert expire_finished(state, now=later) == []  # idempotent
+    # a retry under the expired job's Idempotency-Key is a new request, not a 409
+    again = submit(client, headers={"Idempotency-Key": "scan-7"})
+    assert again.status_code == 202 and again.json()["id"] != done
+    assert submit(client, headers={"Idempotency-Key": "scan-7"}).json()["id"] == again.json()["id"]
     # retention 0 keeps everything
     keep = make_client(job_retention_seconds=0)
     kept = submit(keep).json()["id"]
