@@ -19,7 +19,7 @@ from model import metrics
 from model.correspond import scan_body_correspondences, scan_to_scan
 from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_descent,
                             stage_fit_and_refine, stage_nficp, stage_working_points)
-from model.scan_io import Scan, normalize
+from model.scan_io import normalize
 from model.synthetic import EVAL_SEED, ScanOptions, make_bodies, make_scan
 from model.nficp import NFICPResult, encode_scan
 
@@ -48,9 +48,8 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
     for body in bodies:
         scan = make_scan(body, scan_opts, rng)
         t0 = time.perf_counter()
-        _, norm = normalize(scan.points)
-        pts = stage_working_points(Scan(points=scan.points.astype(np.float64), faces=None, normals=None,
-                                        file_type="npy"), norm)
+        pts_all, norm = normalize(scan.points)
+        pts = stage_working_points(pts_all)
         gt_template = body.vertices[tpl.indices]
         pristine = NFICPResult(network=engine.checkpoint.network, feats=encode_scan(engine.checkpoint.network, pts))
         rows["backbone"].append(metrics.vertex_error(

@@ -466,6 +466,31 @@ def _chamfer_terms(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s
     return s2m, m2s
 
 
+def _working_scan(scan_points: torch.Tensor, max_points: int | None, seed: int) -> torch.Tensor:
+    """The scan (N, 3) as detached float32, randomly subsampled (``seed``) to at most ``max_points``."""
+    scan = scan_points.detach().to(torch.float32)
+    if max_points is not None and len(scan) > max_points:
+        g = torch.Generator().manual_seed(seed)
+        scan = scan[torch.randperm(len(scan), generator=g)[:max_points].to(scan.device)]
+    return scan
+
+
+def _matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: cKDTree | None
+             ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Nearest-neighbour indices (scan -> model, model -> scan) for the terms ``direction`` uses, else None."""
+    nn_s2m = _nearest(scan, verts) if direction in ("both", "scan_to_model") else None
+    nn_m2s = _nearest(verts, scan, scan_tree) if direction in ("both", "model_to_scan") else None
+    return nn_s2m, nn_m2s
+
+
+def _mean_distances(verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree | None) -> dict[str, float]:
+    """Mean nearest distances scan -> model ("s2m") and model -> scan ("m2s"), metres."""
+    with torch.no_grad():
+        a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
+        b = (verts - scan[_nearest(verts, scan, scan_tree)]).norm(dim=-1).mean()
+    return {"s2m": float(a), "m2s": float(b)}
+
+
 def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor,
                    direction: Direction = "both", prior: PosePrior | None = None, iters: int = 150,
                    lr: float = 0.01, sigma: tuple[float, float] = (0.05, 0.015), nn_every: int = 2,
@@ -487,24 +512,15 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
     t0 = time.perf_counter()
     w = {**CHAMFER_WEIGHTS, **(weights or {})}
     device = scan_points.device
-    scan = scan_points.detach().to(torch.float32)
-    if max_scan_points is not None and len(scan) > max_scan_points:
-        g = torch.Generator().manual_seed(seed)
-        scan = scan[torch.randperm(len(scan), generator=g)[:max_scan_points].to(device)]
+    scan = _working_scan(scan_points, max_scan_points, seed)
     skin = Skinner(body_model, _surface_indices(body_model), device=device)
     scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
     prior = _on(prior, device) if prior is not None else None
     free = _Free(params.to(device))
     opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
 
-    def distances(verts: torch.Tensor) -> dict[str, float]:
-        with torch.no_grad():
-            a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
-            b = (verts - scan[_nearest(verts, scan, scan_tree)]).norm(dim=-1).mean()
-        return {"s2m": float(a), "m2s": float(b)}
-
     with torch.no_grad():
-        before = distances(skin(**free.kwargs())[0][0])
+        before = _mean_distances(skin(**free.kwargs())[0][0], scan, scan_tree)
     nn_s2m = nn_m2s = None
     loss = torch.zeros(())
     for step in range(iters):
@@ -514,10 +530,7 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
         kw = free.kwargs()
         verts = skin(**kw)[0][0]
         if step % nn_every == 0:
-            if direction in ("both", "scan_to_model"):
-                nn_s2m = _nearest(scan, verts)
-            if direction in ("both", "model_to_scan"):
-                nn_m2s = _nearest(verts, scan, scan_tree)
+            nn_s2m, nn_m2s = _matches(verts, scan, direction, scan_tree)
         s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sig)
         loss = s2m + m2s + w["betas"] * (kw["betas"] ** 2).sum() + w["scale"] * (free.log_scale ** 2).sum()
         if prior is not None:
@@ -527,7 +540,7 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
         opt.step()
     out = free.params()
     with torch.no_grad():
-        after = distances(skin(**out.as_kwargs())[0][0])
+        after = _mean_distances(skin(**out.as_kwargs())[0][0], scan, scan_tree)
     info = {"loss": float(loss.detach()), "before": before, "after": after, "seconds": time.perf_counter() - t0,
             "num_scan_points": int(len(scan)), "num_model_vertices": skin.num_vertices}
     return out, info
@@ -591,10 +604,7 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     """
     t0 = time.perf_counter()
     device = scan_points.device
-    scan = scan_points.detach().to(torch.float32)
-    if max_scan_points is not None and len(scan) > max_scan_points:
-        g = torch.Generator().manual_seed(seed)
-        scan = scan[torch.randperm(len(scan), generator=g)[:max_scan_points].to(device)]
+    scan = _working_scan(scan_points, max_scan_points, seed)
     base = posed_vertices(body_model, params.to(device))  # (V, 3)
     surface = torch.as_tensor(_surface_indices(body_model), dtype=torch.long, device=device)
     rest = body_model.v_template.detach().cpu().numpy()
@@ -603,22 +613,13 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     disp = torch.zeros_like(base, requires_grad=True)
     opt = torch.optim.Adam([disp], lr=lr)
 
-    def distances(verts: torch.Tensor) -> dict[str, float]:
-        with torch.no_grad():
-            a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
-            b = (verts - scan[_nearest(verts, scan, scan_tree)]).norm(dim=-1).mean()
-        return {"s2m": float(a), "m2s": float(b)}
-
-    before = distances(base[surface])
+    before = _mean_distances(base[surface], scan, scan_tree)
     nn_s2m = nn_m2s = None
     for step in range(iters):
         _set_lr(opt, _lr_at(step, iters, lr))
         verts = (base + disp)[surface]
         if step % nn_every == 0:
-            if direction in ("both", "scan_to_model"):
-                nn_s2m = _nearest(scan, verts)
-            if direction in ("both", "model_to_scan"):
-                nn_m2s = _nearest(verts, scan, scan_tree)
+            nn_s2m, nn_m2s = _matches(verts, scan, direction, scan_tree)
         s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sigma)
         smooth = (torch.sparse.mm(lap, disp) ** 2).sum(-1).mean()
         loss = (s2m + m2s) / sigma ** 2 + laplacian_weight * smooth / sigma ** 2
@@ -628,5 +629,5 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     out = disp.detach()
     if not return_info:
         return out
-    after = distances((base + out)[surface])
+    after = _mean_distances((base + out)[surface], scan, scan_tree)
     return out, {"before": before, "after": after, "seconds": time.perf_counter() - t0}

@@ -108,9 +108,10 @@ def _metric_to_input(norm: Normalization, pts: np.ndarray) -> np.ndarray:
     return norm.invert((np.asarray(pts, np.float64) - norm.center) * norm.scale)
 
 
-def stage_working_points(scan: Scan, norm: Normalization, max_points: int = 10000, voxel: float = 0.005,
-                         seed: int = 0) -> np.ndarray:
-    """(M, 3) normalised points of even density that the network and the refinement work on.
+def stage_working_points(points: np.ndarray, faces: np.ndarray | None = None, max_points: int = 10000,
+                         voxel: float = 0.005, seed: int = 0) -> np.ndarray:
+    """(M, 3) normalised points of even density that the network and the refinement work on, from a scan's
+    (N, 3) normalised points and, for a mesh, its (F, 3) faces.
 
     Scans come with any density: a mesh's vertices can crowd its detailed parts, a capture rig's cloud its
     front. Meshes are resampled uniformly by area; then a voxel filter (0.5% of the largest side, ~0.9 cm on
@@ -118,9 +119,9 @@ def stage_working_points(scan: Scan, norm: Normalization, max_points: int = 1000
     input vertex.
     """
     rng = np.random.default_rng(seed)
-    pts = norm.apply(scan.points)
-    if scan.is_mesh and scan.faces is not None and len(scan.faces) > 0:
-        mesh = trimesh.Trimesh(pts, scan.faces, process=False)
+    pts = np.asarray(points, dtype=np.float64)
+    if faces is not None and len(faces) > 0:
+        mesh = trimesh.Trimesh(pts, faces, process=False)
         if mesh.area > 0:
             pts = np.concatenate([trimesh.sample.sample_surface(mesh, 3 * max_points, seed=seed)[0], pts])
     cells = np.floor(pts / voxel).astype(np.int64)
@@ -255,8 +256,9 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         timings[name] = round(time.perf_counter() - t0, 3)
         return value
 
-    _, norm = timed("normalize", 0.05, lambda: normalize(scan.points, opts.up, opts.units))
-    pts_norm = timed("resample", 0.08, lambda: stage_working_points(scan, norm))
+    pts_all, norm = timed("normalize", 0.05, lambda: normalize(scan.points, opts.up, opts.units))
+    pts_norm = timed("resample", 0.08,
+                     lambda: stage_working_points(pts_all, scan.faces if scan.is_mesh else None))
     metrics["working_points"] = int(len(pts_norm))
     refined = timed("nficp", 0.10, lambda: stage_nficp(engine, pts_norm, opts))
     metrics["nficp_loss_before"] = refined.losses[0]
