@@ -12,7 +12,7 @@ import gc
 import logging
 import time
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from jobstore.logs import configure_logging
@@ -92,7 +92,7 @@ class AccessLog:
         status, dt = started["status"], started["dt"]
         if scope["method"] == "POST" and status == 202:
             self.submit_hist.observe(dt)
-        path = Request(scope).url.path
+        path = scope["path"]
         if path not in ("/healthz", "/readyz", "/metrics"):
             log.info("request", extra={"method": scope["method"], "path": path, "status_code": status,
                                        "duration_ms": round(dt * 1000, 1)})
