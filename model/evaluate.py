@@ -2,8 +2,8 @@
 
 Held-out set: identities from the held-out phenotype samples, poses and yaws from a fixed seed (disjoint from
 training, which draws from the other phenotype samples). For each scan kind it reports the vertex error in cm
-after each stage: backbone alone (690 template points after descent with the pristine weights), + NF-ICP
-(the same with the refined weights), + body fit (all body-model vertices), + refinement (Chamfer). Pairwise:
+after each stage: backbone alone (the 690 template points the pristine field gives, by voting at the
+orientation ``stage_orient`` picks), + NF-ICP (the same with the refined weights), + body fit (all body-model vertices), + refinement (Chamfer). Pairwise:
 consecutive scans of a kind are matched through the body model; error in cm and CorrNet3D's Corr% at 2/5/10%
 of the target's diameter.
 """
@@ -11,17 +11,17 @@ of the target's diameter.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from model import metrics
 from model.correspond import scan_body_correspondences, scan_to_scan
-from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_descent,
-                            stage_fit_and_refine, stage_nficp, stage_working_points)
+from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_estimate,
+                            stage_fit_and_refine, stage_orient, stage_working_points)
 from model.scan_io import normalize
 from model.synthetic import EVAL_SEED, ScanOptions, make_bodies, make_scan
-from model.nficp import NFICPResult, encode_scan
 
 SCAN_KINDS = {
     "clean": (ScanOptions(num_points=8000, noise=0.002), "full"),
@@ -51,13 +51,12 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
         pts_all, norm = normalize(scan.points)
         pts = stage_working_points(pts_all)
         gt_template = body.vertices[tpl.indices]
-        pristine = NFICPResult(network=engine.checkpoint.network, feats=encode_scan(engine.checkpoint.network, pts))
-        rows["backbone"].append(metrics.vertex_error(
-            norm.normalized_to_metres(stage_descent(engine, pristine, pts, opts)[0][1].points), gt_template))
-        refined = stage_nficp(engine, pts, opts)
-        hypotheses = stage_descent(engine, refined, pts, opts)
-        rows["nficp"].append(metrics.vertex_error(norm.normalized_to_metres(hypotheses[0][1].points), gt_template))
-        outcome = stage_fit_and_refine(engine, hypotheses, norm, norm.normalized_to_metres(pts), opts, {})
+        yaw = stage_orient(engine, pts, norm, opts)[0][1]
+        pristine = stage_estimate(engine, pts, yaw, replace(opts, nficp_steps=0))
+        rows["backbone"].append(metrics.vertex_error(norm.normalized_to_metres(pristine.points), gt_template))
+        estimate = stage_estimate(engine, pts, yaw, opts)
+        rows["nficp"].append(metrics.vertex_error(norm.normalized_to_metres(estimate.points), gt_template))
+        outcome = stage_fit_and_refine(engine, [estimate], norm, norm.normalized_to_metres(pts), opts, {})
         rows["fit"].append(metrics.vertex_error(body_vertices(engine, outcome.fitted), body.vertices))
         verts = body_vertices(engine, outcome.params)
         rows["refine"].append(metrics.vertex_error(verts, body.vertices))

@@ -277,8 +277,8 @@ def _batch_params(betas, pose, orient, transl, scale) -> BodyParams:
 
 
 def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
-                      iters: int = 40, lr: float = 0.03,
-                      return_all: bool = False) -> BodyParams | tuple[BodyParams, np.ndarray]:
+                      iters: int = 40, lr: float = 0.03, return_all: bool = False,
+                      point_weights: torch.Tensor | None = None) -> BodyParams | tuple[BodyParams, np.ndarray]:
     """Global orientation, translation and scale of the mean rest body for the 690 points (690, 3).
 
     Umeyama of the rest-pose template points onto ``points`` gives a first similarity (any yaw, even upside
@@ -286,10 +286,12 @@ def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, point
     Adam steps on the L1 data term with betas and pose held at zero: the Umeyama rotation spun by k x 90 deg about
     the body's own up axis, and pure rotations by k x 90 deg about +Y (upright bodies) at the Umeyama scale.
     Returns the best as ``BodyParams`` (betas and pose zero) on ``points``' device; with ``return_all`` also
-    the (8,) final losses of the hypotheses.
+    the (8,) final losses of the hypotheses. ``point_weights`` (690,) weight the data term (see
+    ``fit_to_points``).
     """
     device = points.device
     pts = points.detach().to(torch.float32)
+    wts = _normalised_weights(point_weights, len(pts), device)
     skin = Skinner(body_model, template_indices, device=device)
     rest = skin.v_template.cpu().numpy().astype(np.float64)  # rest pose, mean shape: LBS is the identity
     dst = pts.cpu().numpy().astype(np.float64)
@@ -312,7 +314,7 @@ def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, point
     losses = None
     for step in range(iters + 1):
         verts, _ = skin(**free.kwargs())
-        per_hyp = _robust_l1(verts - pts[None]).mean(1)
+        per_hyp = (_robust_l1(verts - pts[None]) * wts).sum(1)
         losses = per_hyp.detach()
         if step == iters:
             break
@@ -325,8 +327,16 @@ def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, point
     return (out, losses.cpu().numpy()) if return_all else out
 
 
+def _normalised_weights(weights: torch.Tensor | None, n: int, device) -> torch.Tensor:
+    """(n,) float32 weights summing to 1 (uniform when ``weights`` is None), so weighted sums are means."""
+    if weights is None:
+        return torch.full((n,), 1.0 / n, device=device)
+    w = torch.as_tensor(weights, dtype=torch.float32, device=device).clamp_min(0)
+    return w / w.sum().clamp_min(1e-12)
+
+
 def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float, w_scale: float,
-                 irls: int = 3, delta: float = 0.005) -> None:
+                 irls: int = 3, delta: float = 0.005, point_weights: torch.Tensor | None = None) -> None:
     """Closed-form (IRLS for the L1 data term) update of scale, betas and transl for the current pose, in place.
 
     For a fixed pose and orientation the model's vertices are affine in betas, so the output
@@ -353,11 +363,12 @@ def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float
         reg[1:, 1:nb + 1] = math.sqrt(w_betas) * torch.eye(nb, dtype=torch.float64, device=dev)
         reg_b = torch.zeros(nb + 1, dtype=torch.float64, device=dev)
         reg_b[0] = math.sqrt(w_scale)
+        prior_w = _normalised_weights(point_weights, k, dev).double() * k  # mean 1
         wts = torch.ones(k, dtype=torch.float64, device=dev)
         x = None
         for _ in range(irls):
             # weighted LS of sum_i w_i |r_i|^2 / (2 delta K) approximates the mean L1 term
-            sw = (wts / (k * delta)).sqrt().repeat_interleave(3)
+            sw = (wts * prior_w / (k * delta)).sqrt().repeat_interleave(3)
             lhs = torch.cat([a * sw[:, None], reg])
             rhs = torch.cat([b * sw, reg_b])
             x = torch.linalg.lstsq(lhs, rhs[:, None]).solution[:, 0]
@@ -375,10 +386,13 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
                   iters: int = 400, weights: dict[str, float] | None = None, lr: float = 0.03,
                   init: BodyParams | None = None, global_iters: int = 40,
                   betas_lr_mult: float = 5.0, lbfgs_iters: int = 100,
-                  smooth: float = 1e-6, shape_solves: tuple[float, ...] = (0.3, 0.6)) -> tuple[BodyParams, dict]:
+                  smooth: float = 1e-6, shape_solves: tuple[float, ...] = (0.3, 0.6),
+                  point_weights: torch.Tensor | None = None) -> tuple[BodyParams, dict]:
     """Fit the body model to the 690 predicted template points ``points`` (690, 3), metres.
 
-    Energy: mean_i |v_i - p_i|_2 + w_prior * prior(body_pose) + w_betas * |betas|^2 + w_scale * log(scale)^2,
+    Energy: sum_i a_i |v_i - p_i|_2 + w_prior * prior(body_pose) + w_betas * |betas|^2 + w_scale * log(scale)^2,
+    with a_i the ``point_weights`` (690,) normalised to sum 1 (uniform by default: the mean distance), so
+    template points the network is unsure of (unseen in a partial scan) pull less;
     with v_i the model's template vertices (``template_indices``, (690,) vertex ids) and ``weights`` overriding
     ``FIT_WEIGHTS``. Schedule:
 
@@ -398,8 +412,10 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
     device = points.device
     pts = points.detach().to(torch.float32)
     hyp_losses = None
+    wts = _normalised_weights(point_weights, len(pts), device)
     if init is None:
-        init, hyp_losses = initial_alignment(body_model, template_indices, pts, iters=global_iters, return_all=True)
+        init, hyp_losses = initial_alignment(body_model, template_indices, pts, iters=global_iters,
+                                             return_all=True, point_weights=wts)
     skin = Skinner(body_model, template_indices, device=device)
     prior = _on(prior, device)
     free = _Free(init.to(device))
@@ -408,7 +424,7 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
     def energy(anneal: float) -> torch.Tensor:
         kw = free.kwargs()
         verts, _ = skin(**kw)
-        terms["data"] = _robust_l1(verts[0] - pts, eps=smooth).mean()
+        terms["data"] = (_robust_l1(verts[0] - pts, eps=smooth) * wts).sum()
         terms["prior"] = prior(kw["body_pose"])[0]
         return (terms["data"] + anneal * w["prior"] * terms["prior"] + w["betas"] * (kw["betas"] ** 2).sum()
                 + w["scale"] * (free.log_scale ** 2).sum())
@@ -418,7 +434,7 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
     solve_steps = {int(f * iters) for f in shape_solves}
     for step in range(iters):
         if step in solve_steps:
-            _solve_shape(skin, free, pts, w["betas"], w["scale"])
+            _solve_shape(skin, free, pts, w["betas"], w["scale"], point_weights=wts)
         _set_lr(opt, _lr_at(step, iters, lr))
         loss = energy(1.0 + 9.0 * max(0.0, 1.0 - step / (0.5 * iters)))
         opt.zero_grad(set_to_none=True)
@@ -439,7 +455,7 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
     params = free.params()
     with torch.no_grad():
         verts, _ = skin(**params.as_kwargs())
-        final = float(_robust_l1(verts[0] - pts).mean())
+        final = float((_robust_l1(verts[0] - pts) * wts).sum())
     info = {"loss": float(loss.detach()), "data": final, "prior": float(prior_e.detach()), "seconds": time.perf_counter() - t0,
             "hypothesis_losses": None if hyp_losses is None else hyp_losses.tolist()}
     return params, info
@@ -462,17 +478,63 @@ def _chamfer_terms(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s
     if direction in ("both", "scan_to_model"):
         s2m = _geman_mcclure(((scan - verts[nn_s2m]) ** 2).sum(-1), sigma).mean()
     if direction in ("both", "model_to_scan"):
-        m2s = _geman_mcclure(((verts - scan[nn_m2s]) ** 2).sum(-1), sigma).mean()
+        rho = _geman_mcclure(((verts - scan[nn_m2s.clamp_min(0)]) ** 2).sum(-1), sigma)
+        m2s = torch.where(nn_m2s >= 0, rho, torch.zeros_like(rho)).mean()  # -1: vertex without a match
     return s2m, m2s
 
 
-def _working_scan(scan_points: torch.Tensor, max_points: int | None, seed: int) -> torch.Tensor:
-    """The scan (N, 3) as detached float32, randomly subsampled (``seed``) to at most ``max_points``."""
+def _working_scan(scan_points: torch.Tensor, max_points: int | None, seed: int,
+                  labels: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:
+    """The scan (N, 3) as detached float32, randomly subsampled (``seed``) to at most ``max_points``, and the
+    matching rows of the per-point ``labels`` (N,) if given."""
     scan = scan_points.detach().to(torch.float32)
     if max_points is not None and len(scan) > max_points:
         g = torch.Generator().manual_seed(seed)
-        scan = scan[torch.randperm(len(scan), generator=g)[:max_points].to(scan.device)]
-    return scan
+        keep = torch.randperm(len(scan), generator=g)[:max_points]
+        scan = scan[keep.to(scan.device)]
+        labels = None if labels is None else np.asarray(labels)[keep.numpy()]
+    return scan, labels
+
+
+class PartMatcher:
+    """Nearest neighbours that stay inside body parts: a scan point labelled part k (by the network) is matched
+    only to model vertices of part k, and a model vertex of part k only to scan points labelled k.
+
+    Plain Chamfer lets a model arm folded on the chest settle there, since the chest points are near; with
+    part labels the model's arm vertices can only reach the scan's arm points, however far. Scan points with
+    label -1 (unsure) match any vertex that has a part; vertices with label -1, and those of a part with no
+    labelled scan point, get -1 (no model -> scan term: they follow their skeleton).
+    ``vertex_labels`` (K,) part of each model vertex in the refinement's vertex subset, ``scan_labels`` (N,).
+    """
+
+    def __init__(self, vertex_labels: np.ndarray, scan_labels: np.ndarray, scan: np.ndarray):
+        self.vertex_labels, self.scan_labels = np.asarray(vertex_labels), np.asarray(scan_labels)
+        self.scan = np.asarray(scan)
+        self.parts = np.unique(self.vertex_labels[self.vertex_labels >= 0])
+        self.vertex_members = {k: np.flatnonzero(self.vertex_labels == k) for k in self.parts}
+        self.scan_members = {k: np.flatnonzero(self.scan_labels == k) for k in self.parts}
+        self.scan_trees = {k: cKDTree(self.scan[m]) for k, m in self.scan_members.items() if len(m) > 0}
+        self.unlabelled = np.flatnonzero(~np.isin(self.scan_labels, self.parts))
+        labelled = np.flatnonzero(self.vertex_labels >= 0)
+        self.labelled_vertices = labelled if len(labelled) else np.arange(len(self.vertex_labels))
+
+    def match(self, verts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scan -> model (N,), model -> scan (K,)) nearest indices within parts, on ``verts``' device."""
+        v = verts.detach().cpu().numpy()
+        s2m = np.empty(len(self.scan), dtype=np.int64)
+        m2s = np.full(len(v), -1, dtype=np.int64)  # vertices of no part (label -1) follow their skeleton
+        for k in self.parts:
+            vm, sm = self.vertex_members[k], self.scan_members[k]
+            if len(sm):
+                s2m[sm] = vm[cKDTree(v[vm]).query(self.scan[sm])[1]]
+                m2s[vm] = sm[self.scan_trees[k].query(v[vm])[1]]
+            else:
+                m2s[vm] = -1  # no scan point of this part: its vertices follow the skeleton, not the scan
+        if len(self.unlabelled):
+            lv = self.labelled_vertices
+            s2m[self.unlabelled] = lv[cKDTree(v[lv]).query(self.scan[self.unlabelled])[1]]
+        dev = verts.device
+        return torch.as_tensor(s2m, device=dev), torch.as_tensor(m2s, device=dev)
 
 
 def _matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: cKDTree | None
@@ -495,7 +557,8 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
                    direction: Direction = "both", prior: PosePrior | None = None, iters: int = 150,
                    lr: float = 0.01, sigma: tuple[float, float] = (0.05, 0.015), nn_every: int = 2,
                    weights: dict[str, float] | None = None, max_scan_points: int | None = 20000,
-                   seed: int = 0, betas_lr_mult: float = 5.0) -> tuple[BodyParams, dict]:
+                   seed: int = 0, betas_lr_mult: float = 5.0, scan_labels: np.ndarray | None = None,
+                   vertex_labels: np.ndarray | None = None, vertex_stride: int = 1) -> tuple[BodyParams, dict]:
     """Chamfer refinement of all parameters against a scan (N, 3), metres.
 
     Energy: GM(scan->model) + GM(model->scan) (or one of them, ``direction``) over the model's surface vertices
@@ -506,15 +569,23 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
     recomputed every ``nn_every`` Adam steps on detached points; scans above ``max_scan_points`` are randomly
     subsampled (``seed``). Returns (params on the scan's device, info) with "s2m"/"m2s" (mean nearest
     distances, m, before and after), "seconds".
+
+    With ``scan_labels`` (N,) (part of each scan point, -1 = unsure) and ``vertex_labels`` (V,) (part of each
+    body-model vertex), nearest neighbours stay inside parts (``PartMatcher``), in both directions.
+    ``vertex_stride`` > 1 uses every k-th surface vertex only (a coarse pass costs k times less).
     """
     if direction not in ("both", "scan_to_model", "model_to_scan"):
         raise ValueError(f"direction must be 'both', 'scan_to_model' or 'model_to_scan', got {direction!r}")
     t0 = time.perf_counter()
     w = {**CHAMFER_WEIGHTS, **(weights or {})}
     device = scan_points.device
-    scan = _working_scan(scan_points, max_scan_points, seed)
-    skin = Skinner(body_model, _surface_indices(body_model), device=device)
+    scan, scan_labels = _working_scan(scan_points, max_scan_points, seed, scan_labels)
+    surface = _surface_indices(body_model)[::max(1, int(vertex_stride))]
+    skin = Skinner(body_model, surface, device=device)
     scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
+    parts = None
+    if scan_labels is not None and vertex_labels is not None:
+        parts = PartMatcher(np.asarray(vertex_labels)[surface], scan_labels, scan.cpu().numpy())
     prior = _on(prior, device) if prior is not None else None
     free = _Free(params.to(device))
     opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
@@ -530,7 +601,10 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
         kw = free.kwargs()
         verts = skin(**kw)[0][0]
         if step % nn_every == 0:
-            nn_s2m, nn_m2s = _matches(verts, scan, direction, scan_tree)
+            if parts is not None:
+                nn_s2m, nn_m2s = parts.match(verts)
+            else:
+                nn_s2m, nn_m2s = _matches(verts, scan, direction, scan_tree)
         s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sig)
         loss = s2m + m2s + w["betas"] * (kw["betas"] ** 2).sum() + w["scale"] * (free.log_scale ** 2).sum()
         if prior is not None:
@@ -604,7 +678,7 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     """
     t0 = time.perf_counter()
     device = scan_points.device
-    scan = _working_scan(scan_points, max_scan_points, seed)
+    scan, _ = _working_scan(scan_points, max_scan_points, seed)
     base = posed_vertices(body_model, params.to(device))  # (V, 3)
     surface = torch.as_tensor(_surface_indices(body_model), dtype=torch.long, device=device)
     rest = body_model.v_template.detach().cpu().numpy()

@@ -19,6 +19,9 @@ import numpy as np
 import torch
 
 from model.network import LVD16, distance_grid
+from model.scan_io import normalize
+from model.synthetic import yaw_matrix
+from model.template import Template
 
 
 @dataclass
@@ -82,6 +85,59 @@ class DescentResult:
     residual: float  # mean norm of the last step: how far the field still wants to move the points
 
 
+@dataclass
+class VoteResult:
+    points: np.ndarray  # (690, 3) normalised template points voted by the scan's own points
+    confidence: np.ndarray  # (690,) in (0, 1]: 1 where scan points sit on the template point, ~0 where none do
+    labels: np.ndarray  # (N,) template point each scan point is nearest to (eq. 5's argmin)
+    min_offset: np.ndarray  # (N,) that smallest predicted offset norm (normalised units)
+
+
+def predicted_offsets(network: LVD16, feats: list[torch.Tensor], points: np.ndarray,
+                      chunk: int = 2048) -> torch.Tensor:
+    """(N, 690, 3) offsets the field predicts from normalised points (N, 3) to every template point."""
+    device = next(network.parameters()).device
+    q = torch.as_tensor(points, dtype=torch.float32, device=device)[None]
+    with torch.no_grad():
+        return torch.cat([network.decode(network.features(feats, q[:, i:i + chunk]))[0]
+                          for i in range(0, q.shape[1], chunk)])
+
+
+def vote_template_points(network: LVD16, feats: list[torch.Tensor], points: np.ndarray, k: int = 8,
+                         scale: float = 0.02, segments: np.ndarray | None = None) -> VoteResult:
+    """Template points from the field evaluated at the scan's own points (N, 3), no descent.
+
+    Each scan point p_j predicts where every template point i lies: p_j + f(p_j)_i. Near the surface the
+    offsets are short, inside the range the field was trained on (its targets are clamped), so the best
+    witnesses of template point i are the ``k`` scan points with the smallest predicted offset to it; the
+    estimate is the per-axis median of their votes. Vertex descent instead walks the field from the rest
+    template, and on real people its arm points stop at the shoulders (docs/BENCHMARKS.md, realval); the
+    votes come from the arms themselves. ``confidence`` = exp(-(mean witness offset / ``scale``)^2): a template
+    point that no scan point lies on (hidden in a partial scan) gets ~0.
+
+    With ``segments`` (690,) (the template point's segment, i.e. its head), a witness of template point i must
+    itself be labelled (eq. 5) with a point of i's segment: on real people the field can predict short
+    offsets from the chest to the hands, and a hand that no scan point is labelled with is better left to the
+    body model (confidence 0) than voted onto the chest.
+    """
+    offsets = predicted_offsets(network, feats, points)  # (N, 690, 3)
+    norms = offsets.norm(dim=-1)  # (N, 690)
+    min_off, labels = norms.min(dim=1)
+    k = min(k, norms.shape[0])
+    ranked = norms
+    if segments is not None:
+        seg = torch.as_tensor(np.asarray(segments), device=norms.device)
+        ranked = torch.where(seg[labels][:, None] == seg[None, :], norms, torch.full_like(norms, float("inf")))
+    best, who = torch.topk(ranked, k, dim=0, largest=False)  # (k, 690)
+    pts = torch.as_tensor(points, dtype=offsets.dtype, device=offsets.device)
+    tpl = torch.arange(norms.shape[1], device=offsets.device)
+    votes = pts[who] + offsets[who, tpl[None]]  # (k, 690, 3)
+    estimate = votes.median(dim=0).values
+    conf = torch.exp(-(best.mean(0) / scale) ** 2)  # inf (no witness in the segment) -> 0
+    return VoteResult(points=estimate.cpu().numpy().astype(np.float64), confidence=conf.cpu().numpy(),
+                      labels=labels.cpu().numpy(), min_offset=min_off.cpu().numpy())
+
+
 def vertex_descent(network: LVD16, feats: list[torch.Tensor], start: np.ndarray, steps: int = 30) -> DescentResult:
     """Move each template point by its own predicted offset, x_i <- x_i + f(x_i)_i, ``steps`` times."""
     device = next(network.parameters()).device
@@ -94,3 +150,9 @@ def vertex_descent(network: LVD16, feats: list[torch.Tensor], start: np.ndarray,
             step = offsets[:, idx, idx]
             x = (x + step).clamp(-network.cfg.extent, network.cfg.extent)
     return DescentResult(points=x[0].cpu().numpy().astype(np.float64), residual=float(step.norm(dim=-1).mean()))
+
+
+def start_points(template: Template, yaw: float = 0.0) -> np.ndarray:
+    """(690, 3) where vertex descent starts: the rest template, centred on its bbox, largest side 1, yawed."""
+    pts, _ = normalize(template.points)
+    return pts @ yaw_matrix(yaw).T

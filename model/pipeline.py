@@ -15,6 +15,7 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -25,16 +26,23 @@ from scipy.spatial import cKDTree
 
 from model.body_model import BodyModel, load_body_model
 from model.checkpoint import Checkpoint, load_checkpoint
-from model.correspond import Correspondences, scan_body_correspondences, scan_to_scan
+from model.clutter import clutter_mask
+from model.correspond import (Correspondences, registration_quality, scan_body_correspondences,
+                               scan_to_scan)
 from model.errors import ScanError
 from model.fitting import BodyParams, fit_to_points, refine_chamfer, refine_detail
-from model.nficp import DescentResult, NFICPResult, nficp_refine, vertex_descent
+from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, start_points, vertex_descent,
+                         vote_template_points)
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, load_scan, normalize, save_ply
-from model.train import resolve_device, start_points
+from model.synthetic import yaw_matrix
+from model.template import vertex_segments
+from model.runtime import apply_thread_cap, resolve_device
 
 Progress = Callable[[str, float], None]
 REFINEMENTS = ("none", "chamfer", "detail")
+TEMPLATE_POINTS = ("vote", "descent")
+HAND_JOINTS = (20, 21, 22, 23)  # SMPL wrists and hands
 KINDS = {"full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
 
 
@@ -51,13 +59,24 @@ class Engine:
     def checkpoint_id(self) -> str:
         return self.checkpoint.id
 
+    @cached_property
+    def trusted_segments(self) -> np.ndarray:
+        """Segments whose labels place limbs: all but those mostly skinned to the wrists and hands."""
+        weights = self.body_model.smpl.lbs_weights.detach().cpu().numpy()  # (V, 24)
+        hand = weights[:, list(HAND_JOINTS)].sum(1)
+        segs = self.vertex_segments
+        share = np.array([hand[segs == k].mean() for k in range(int(segs.max()) + 1)])
+        return np.flatnonzero(share < 0.5)
+
+    @cached_property
+    def vertex_segments(self) -> np.ndarray:
+        """(V,) the template segment (network head) each body-model vertex belongs to."""
+        return vertex_segments(self.checkpoint.template, self.body_model.v_template.detach().cpu().numpy())
+
 
 def load_engine(checkpoint: str | None = None, device: str = "auto", body_model: str | None = None) -> Engine:
-    """Load everything a registration needs. ``NFICP_THREADS`` caps torch's CPU threads: on a machine that
-    also runs other work, fewer threads than cores avoid OpenMP contention (measured: 10x slower at 2 threads
-    on 2 busy cores, see docs/BENCHMARKS.md)."""
-    if os.environ.get("NFICP_THREADS"):
-        torch.set_num_threads(max(1, int(os.environ["NFICP_THREADS"])))
+    """Load everything a registration needs, on ``device``, with torch's threads capped (``apply_thread_cap``)."""
+    apply_thread_cap()
     dev = resolve_device(device)
     bm = load_body_model(body_model).to(dev)
     ckpt = load_checkpoint(checkpoint, body_model=bm, device=dev)
@@ -72,10 +91,19 @@ class RegistrationOptions:
     kind: str = "full"  # full | partial | cluttered: picks the Chamfer direction
     nficp_steps: int = 20
     nficp_lr: float = 1e-4
+    template_points: str = "vote"  # vote | descent: how the 690 points come out of the field
     descent_steps: int = 30
     start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
-    fit_hypotheses: int = 2
-    max_refine_points: int = 8000
+    screen_yaws: int = 8  # yaws the scan is turned to before the network; the most consistent one is kept
+    fit_hypotheses: int = 1
+    max_refine_points: int = 6000
+    chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
+    chamfer_iters: int = 150
+    part_refine_iters: int = 100  # part-constrained Chamfer steps before the plain one (0: off)
+    part_sigma: tuple[float, float] = (0.1, 0.03)
+    label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
+    arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
+    retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try the next orientation too
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -90,6 +118,10 @@ class RegistrationOptions:
             raise ScanError("bad_option", f"kind must be one of {tuple(KINDS)}, not {opts.kind!r}")
         if not (isinstance(opts.nficp_steps, int) and 0 <= opts.nficp_steps <= 200):
             raise ScanError("bad_option", "nficp_steps must be an integer in [0, 200]")
+        if opts.template_points not in TEMPLATE_POINTS:
+            raise ScanError("bad_option", f"template_points must be one of {TEMPLATE_POINTS}")
+        if not (isinstance(opts.screen_yaws, int) and 1 <= opts.screen_yaws <= 16):
+            raise ScanError("bad_option", "screen_yaws must be an integer in [1, 16]")
         return opts
 
 
@@ -97,7 +129,8 @@ class RegistrationOptions:
 class Registration:
     params: BodyParams  # metric frame
     vertices: np.ndarray  # (V, 3) registered mesh, input frame and units
-    template_points: np.ndarray  # (690, 3) after descent, input frame and units
+    template_points: np.ndarray  # (690, 3) from the field (vote or descent), input frame and units
+    fitted_vertices: np.ndarray  # (V, 3) the body fitted to the 690 points, before refinement, input frame
     correspondences: Correspondences
     normalization: Normalization
     metrics: dict = field(default_factory=dict)
@@ -132,6 +165,28 @@ def stage_working_points(points: np.ndarray, faces: np.ndarray | None = None, ma
     return pts
 
 
+def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarray, Normalization]:
+    """(N,) mask of the scan points that are the person (not floor or detached clutter, ``clutter_mask``)
+    and the normalisation of those points alone: a floor must not set the person's size for the network."""
+    _, norm = normalize(scan.points, opts.up, opts.units)
+    body = ~clutter_mask(norm.to_metres_frame(scan.points))
+    if not body.all():
+        _, norm = normalize(scan.points[body], opts.up, opts.units)
+    return body, norm
+
+
+def body_faces(scan: Scan, body_mask: np.ndarray) -> np.ndarray | None:
+    """The scan's faces between body points only, renumbered for ``scan.points[body_mask]``; None for a
+    point cloud."""
+    if not scan.is_mesh:
+        return None
+    if body_mask.all():
+        return scan.faces
+    new_index = np.cumsum(body_mask) - 1
+    faces = scan.faces[body_mask[scan.faces].all(axis=1)]
+    return new_index[faces] if len(faces) else None
+
+
 def stage_nficp(engine: Engine, points: np.ndarray, opts: RegistrationOptions) -> NFICPResult:
     return nficp_refine(engine.checkpoint.network, points, steps=opts.nficp_steps, lr=opts.nficp_lr)
 
@@ -156,22 +211,111 @@ def stage_descent(engine: Engine, refined: NFICPResult, points: np.ndarray,
     return sorted(hypotheses, key=lambda h: h[0])
 
 
-def stage_fit(engine: Engine, points_metric: np.ndarray) -> tuple[BodyParams, dict]:
+@dataclass
+class TemplateEstimate:
+    """The 690 template points one orientation hypothesis gives, in the normalised frame of the scan."""
+
+    points: np.ndarray  # (690, 3)
+    weights: np.ndarray | None  # (690,) confidence of each point (None: all equal)
+    yaw: float  # the turn about +Y the scan was given before the network saw it
+    losses: list[float] = field(default_factory=list)  # NF-ICP's eq. 6 before each step and after the last
+    point_labels: np.ndarray | None = None  # (M,) template point nearest to each working point (eq. 5)
+    point_offsets: np.ndarray | None = None  # (M,) that point's predicted offset norm (normalised units)
+
+
+def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
+                 opts: RegistrationOptions, max_points: int = 2000) -> list[tuple[float, float]]:
+    """Which way to turn the scan before the network: ``(residual, yaw)`` for ``opts.screen_yaws`` turns
+    about +Y, best first.
+
+    The field was trained on every yaw, but it is not equally good at all of them: on real people it can
+    mistake the arms' axis for the front-back one (realval shape 20). For each turn the pristine field votes
+    the 690 points from a subsample of the scan and a short body fit measures how well one plausible body
+    explains them (mean distance, metres): a confused field votes points no body fits."""
+    net = engine.checkpoint.network
+    sub = points[:: max(1, len(points) // max_points)]
+    out = []
+    for yaw in np.arange(opts.screen_yaws) * (2 * np.pi / opts.screen_yaws):
+        rot = yaw_matrix(yaw)
+        vote = vote_template_points(net, encode_scan(net, points @ rot.T), sub @ rot.T)
+        target = torch.as_tensor(norm.normalized_to_metres(vote.points @ rot), dtype=torch.float32,
+                                 device=engine.device)
+        _, info = fit_to_points(engine.body_model, engine.checkpoint.template.indices, target, engine.prior,
+                                iters=60, lbfgs_iters=0, global_iters=20, shape_solves=(0.5,))
+        out.append((float(info["data"]), float(yaw)))
+    return sorted(out)
+
+
+def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: RegistrationOptions) -> TemplateEstimate:
+    """NF-ICP on the scan turned by ``yaw``, then the 690 points by voting (default) or vertex descent."""
+    rot = yaw_matrix(yaw)
+    turned = points @ rot.T
+    refined = stage_nficp(engine, turned, opts)
+    if opts.template_points == "vote":
+        vote = vote_template_points(refined.network, refined.feats, turned,
+                                    segments=engine.checkpoint.template.segments)
+        return TemplateEstimate(vote.points @ rot, vote.confidence, yaw, refined.losses, vote.labels,
+                                vote.min_offset)
+    best = stage_descent(engine, refined, turned, opts)[0][1]
+    return TemplateEstimate(best.points @ rot, None, yaw, refined.losses)
+
+
+def stage_fit(engine: Engine, points_metric: np.ndarray,
+              weights: np.ndarray | None = None) -> tuple[BodyParams, dict]:
     pts = torch.as_tensor(points_metric, dtype=torch.float32, device=engine.device)
-    return fit_to_points(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior)
+    w = None if weights is None else torch.as_tensor(weights, dtype=torch.float32, device=engine.device)
+    return fit_to_points(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior, point_weights=w)
 
 
-def stage_refine(engine: Engine, params: BodyParams, scan_metric: np.ndarray,
+def scan_part_labels(engine: Engine, est: TemplateEstimate, max_offset: float) -> np.ndarray | None:
+    """(M,) the body part (template segment) of each working point, -1 where the field is unsure (its smallest
+    predicted offset exceeds ``max_offset``, normalised units); None without per-point labels."""
+    if est.point_labels is None:
+        return None
+    parts = engine.checkpoint.template.segments[est.point_labels]
+    return np.where(est.point_offsets <= max_offset, parts, -1)
+
+
+def refinement_points(work_metric: np.ndarray, labels: np.ndarray | None, opts: RegistrationOptions
+                      ) -> tuple[torch.Tensor, np.ndarray | None]:
+    """The (M, 3) metric points the refinement fits (a fixed random subset of at most
+    ``opts.max_refine_points``) and their part labels."""
+    pts = work_metric
+    if len(pts) > opts.max_refine_points:
+        keep = np.random.default_rng(0).choice(len(pts), opts.max_refine_points, replace=False)
+        pts = pts[keep]
+        labels = None if labels is None else labels[keep]
+    return torch.as_tensor(pts, dtype=torch.float32), labels
+
+
+def stage_part_refine(engine: Engine, params: BodyParams, target: torch.Tensor, labels: np.ndarray | None,
+                      opts: RegistrationOptions) -> tuple[BodyParams, dict]:
+    """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``):
+    it moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
+    (``PartMatcher``). A no-op without labels or with refinement ``none``.
+
+    The hands' labels are not used here (``engine.trusted_segments``): a hand is smaller than two voxels of
+    the network's grid, and on real people the field confidently labels chest points as hands (realval); the
+    forearms place the arm and the hands follow it, then the plain Chamfer settles them."""
+    if labels is None or opts.part_refine_iters <= 0 or opts.refinement == "none":
+        return params, {}
+    trusted = engine.trusted_segments
+    scan_labels = np.where(np.isin(labels, trusted), labels, -1)
+    vertex_labels = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
+    return refine_chamfer(engine.body_model, params, target.to(engine.device), KINDS[opts.kind], engine.prior,
+                          iters=opts.part_refine_iters, sigma=tuple(opts.part_sigma), scan_labels=scan_labels,
+                          vertex_labels=vertex_labels, vertex_stride=3, max_scan_points=3000)
+
+
+def stage_refine(engine: Engine, params: BodyParams, target: torch.Tensor,
                  opts: RegistrationOptions) -> tuple[BodyParams, np.ndarray | None, dict]:
-    """Chamfer refinement (direction by scan kind) and, for ``detail``, per-vertex displacements."""
+    """Chamfer refinement against the (M, 3) metric ``target`` points (direction by scan kind) and, for
+    ``detail``, per-vertex displacements."""
     if opts.refinement == "none":
         return params, None, {}
-    rng = np.random.default_rng(0)
-    pts = scan_metric
-    if len(pts) > opts.max_refine_points:
-        pts = pts[rng.choice(len(pts), opts.max_refine_points, replace=False)]
-    target = torch.as_tensor(pts, dtype=torch.float32, device=engine.device)
-    params, info = refine_chamfer(engine.body_model, params, target, KINDS[opts.kind], engine.prior)
+    target = target.to(engine.device)
+    params, info = refine_chamfer(engine.body_model, params, target, KINDS[opts.kind], engine.prior,
+                                  iters=opts.chamfer_iters, sigma=tuple(opts.chamfer_sigma))
     displacements = None
     if opts.refinement == "detail":
         displacements = refine_detail(engine.body_model, params, target)
@@ -191,33 +335,71 @@ class FitOutcome:
     fitted: BodyParams  # after the fit to the 690 points
     params: BodyParams  # after refinement
     displacements: np.ndarray | None  # (V, 3) for refinement "detail"
-    template_metric: np.ndarray  # (690, 3) the descent result it started from
+    template_metric: np.ndarray  # (690, 3) the field's template points it started from
     info: dict
+    surface_distance: float = float("inf")  # how well the final body lies on the scan (``surface_distance``)
+    coverage: float = 0.0  # share of the working points within 2 cm of the final body
 
 
-def stage_fit_and_refine(engine: Engine, hypotheses: list[tuple[float, DescentResult, float]],
-                         norm: Normalization, work_metric: np.ndarray, opts: RegistrationOptions,
+# SMPL joints of the arms (collars to hands), 1-based: their rows in body_pose are (j - 1) * 3 ... + 3.
+ARM_JOINTS = (13, 14, 16, 17, 18, 19, 20, 21, 22, 23)
+
+
+# Shoulder abduction (rotation about the body's z axis, radians) of each arm restart, from the rest A pose:
+# the rest pose itself, arms along the body, arms horizontal (T pose). Left shoulder is joint 16, right 17.
+ARM_STARTS = {"arms_at_rest": 0.0, "arms_down": -0.7, "arms_out": 0.8}
+
+
+def arms_restarted(params: BodyParams, abduction: float) -> BodyParams:
+    """The same body with both arms back in the rest pose, then raised (+) or lowered (-) by ``abduction``."""
+    out = params.detach()
+    for j in ARM_JOINTS:
+        out.body_pose[:, (j - 1) * 3:j * 3] = 0.0
+    out.body_pose[:, 15 * 3 + 2] = abduction  # joint 16, z
+    out.body_pose[:, 16 * 3 + 2] = -abduction  # joint 17, z (mirrored)
+    return out
+
+
+def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
+                         work_metric: np.ndarray, opts: RegistrationOptions,
                          timings: dict[str, float]) -> FitOutcome:
-    """Fit and refine the ``opts.fit_hypotheses`` best descent results; keep the one whose final body lies
-    best on the scan. Body fits from a weak backbone fall into different minima; a second try is cheap."""
+    """Fit each template estimate; from the fit and (``opts.arm_restarts``) from the fit with its arms at
+    rest, run the part-constrained Chamfer; the start whose body then lies best on the scan (label-free
+    surface distance) gets the full refinement. The best estimate wins the same way.
+
+    On real people the field can put the hands on the chest (realval): a fit that follows it bends the
+    elbows, and no refinement straightens them. Restarting the arms from the rest pose and letting the scan
+    choose costs one part-constrained pass."""
     best, scores = None, []
-    for _, descent, yaw in hypotheses[:max(1, opts.fit_hypotheses)]:
-        template_metric = norm.normalized_to_metres(descent.points)
+    target, labels_all = None, None
+    for est in estimates:
+        template_metric = norm.normalized_to_metres(est.points)
         t0 = time.perf_counter()
-        fitted, fit_info = stage_fit(engine, template_metric)
+        fitted, fit_info = stage_fit(engine, template_metric, est.weights)
         t1 = time.perf_counter()
-        params, displacements, ref_info = stage_refine(engine, fitted, work_metric, opts)
-        t2 = time.perf_counter()
         timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
-        timings["refine"] = round(timings.get("refine", 0.0) + t2 - t1, 3)
+        target, labels = refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)
+        starts = [("fit", fitted)] + ([(name, arms_restarted(fitted, a)) for name, a in ARM_STARTS.items()]
+                                      if opts.arm_restarts else [])
+        tried = []
+        for start_name, start in starts:
+            params, info = stage_part_refine(engine, start, target, labels, opts)
+            score = surface_distance(body_vertices(engine, params), work_metric, opts.kind)
+            tried.append((score, start_name, params, info))
+        score, start_name, params, part_info = min(tried, key=lambda t: t[0])
+        params, displacements, ref_info = stage_refine(engine, params, target, opts)
+        ref_info["parts"] = part_info
+        timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
         verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
         score = surface_distance(verts, work_metric, opts.kind)
-        scores.append(round(score, 5))
+        scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
+                       "by_start": {t[1]: round(t[0], 5) for t in tried}})
         if best is None or score < best[0]:
+            coverage = float((cKDTree(verts).query(work_metric)[0] <= 0.02).mean())
             best = (score, FitOutcome(fitted, params, displacements, template_metric,
-                                      {"start_yaw": yaw, "fit": _json_safe(fit_info),
-                                       "refine": _json_safe(ref_info)}))
-    best[1].info["surface_distance_by_hypothesis_m"] = scores
+                                      {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),
+                                       "refine": _json_safe(ref_info)}, score, coverage))
+    best[1].info["hypotheses"] = scores
     return best[1]
 
 
@@ -256,31 +438,44 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         timings[name] = round(time.perf_counter() - t0, 3)
         return value
 
-    pts_all, norm = timed("normalize", 0.05, lambda: normalize(scan.points, opts.up, opts.units))
-    pts_norm = timed("resample", 0.08,
-                     lambda: stage_working_points(pts_all, scan.faces if scan.is_mesh else None))
+    body_mask, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
+    metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
+    pts_norm = timed("resample", 0.08, lambda: stage_working_points(
+        norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
-    refined = timed("nficp", 0.10, lambda: stage_nficp(engine, pts_norm, opts))
-    metrics["nficp_loss_before"] = refined.losses[0]
-    metrics["nficp_loss_after"] = refined.losses[-1]
-    hypotheses = timed("descent", 0.30, lambda: stage_descent(engine, refined, pts_norm, opts))
-    metrics["descent_residual"] = hypotheses[0][1].residual
-    metrics["descent_chamfer_by_start_yaw"] = {round(y, 3): round(s, 5) for s, _, y in hypotheses}
+    orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
+    metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
+    estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts)
+                                               for _, yaw in orients[:max(1, opts.fit_hypotheses)]])
+    metrics["nficp_loss_before"] = estimates[0].losses[0]
+    metrics["nficp_loss_after"] = estimates[0].losses[-1]
     scan_metric = norm.to_metres_frame(scan.points)
     work_metric = norm.normalized_to_metres(pts_norm)
     progress("fit", 0.40)
-    outcome = stage_fit_and_refine(engine, hypotheses, norm, work_metric, opts, timings)
+    outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings)
+    if outcome.coverage < opts.retry_coverage and len(orients) > len(estimates):
+        # A poor fit is often a wrong orientation: try the next one the screening ranked, keep the better.
+        progress("retry", 0.70)
+        extra = stage_estimate(engine, pts_norm, orients[len(estimates)][1], opts)
+        retry = stage_fit_and_refine(engine, [extra], norm, work_metric, opts, timings)
+        metrics["retry"] = {"yaw": extra.yaw, "coverage": round(retry.coverage, 4),
+                            "first_coverage": round(outcome.coverage, 4)}
+        if retry.surface_distance < outcome.surface_distance:
+            outcome = retry
     metrics.update(outcome.info)
     params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
     verts_metric = body_vertices(engine, params)
     if displacements is not None:
         verts_metric = verts_metric + displacements
-    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric))
+    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric,
+                                                                        known_clutter=~body_mask))
     metrics["clutter_fraction"] = float((corr.scan_to_template < 0).mean())
     metrics["clutter_threshold_m"] = corr.clutter_threshold
+    metrics["quality"] = registration_quality(scan_metric, verts_metric, corr)
     return Registration(
         params=params, vertices=_metric_to_input(norm, verts_metric),
-        template_points=_metric_to_input(norm, template_metric), correspondences=corr,
+        template_points=_metric_to_input(norm, template_metric),
+        fitted_vertices=_metric_to_input(norm, body_vertices(engine, outcome.fitted)), correspondences=corr,
         normalization=norm, metrics=metrics, timings_s=timings)
 
 

@@ -34,7 +34,7 @@ _B = {
     "neck": ((-0.4, 0.6), (-0.6, 0.6), (-0.3, 0.3)),
     "collar_l": ((-0.2, 0.2), (-0.2, 0.2), (-0.1, 0.4)), "collar_r": ((-0.2, 0.2), (-0.2, 0.2), (-0.4, 0.1)),
     "head": ((-0.3, 0.4), (-0.5, 0.5), (-0.2, 0.2)),
-    "shoulder_l": ((-1.4, 0.8), (-0.8, 0.8), (-0.6, 1.8)), "shoulder_r": ((-1.4, 0.8), (-0.8, 0.8), (-1.8, 0.6)),
+    "shoulder_l": ((-1.4, 0.8), (-0.8, 0.8), (-0.8, 1.8)), "shoulder_r": ((-1.4, 0.8), (-0.8, 0.8), (-1.8, 0.8)),
     "elbow": ((-0.2, 0.2), (-0.3, 0.3), (-0.2, 0.2)),  # plus a flexion about the arm's own axis, below
     "wrist": ((-0.5, 0.5), (-0.4, 0.4), (-0.5, 0.5)),
     "hand": ((-0.2, 0.2), (-0.2, 0.2), (-0.2, 0.2)),
@@ -74,20 +74,55 @@ KEY_POSES = {
     "t_pose": _pose(j16=[0, 0, 0.8], j17=[0, 0, -0.8]),
     "bending": _pose(j1=[-0.6, 0, 0], j2=[-0.6, 0, 0], j3=[0.5, 0, 0], j6=[0.3, 0, 0], j9=[0.2, 0, 0],
                      j16=[-0.6, 0, 0], j17=[-0.6, 0, 0]),
+    # What capture rigs and real collections see (measured gap on real shapes, issue 7): arms along the body,
+    # one arm up, reaching, wide stances, lunges, kneeling, kicking, sitting on the floor, throwing.
+    "arms_down": _pose(j16=[0, 0, -0.7], j17=[0, 0, 0.7]),
+    "a_pose_wide": _pose(j16=[0, 0, 0.4], j17=[0, 0, -0.4], j1=[0, 0, 0.15], j2=[0, 0, -0.15]),
+    "one_arm_up": _pose(j16=[0, 0, 1.7], j17=[0, 0, -0.3], j13=[0, 0, 0.3]),
+    "reaching": _pose(j16=[-1.3, 0, 0.3], j17=[-1.3, 0, -0.3], j3=[0.2, 0, 0]),
+    "wide_stance": _pose(j1=[0, 0, 0.5], j2=[0, 0, -0.5], j16=[0, 0, 0.3], j17=[0, 0, -0.3]),
+    "star": _pose(j1=[0, 0, 0.6], j2=[0, 0, -0.6], j16=[0, 0, 1.3], j17=[0, 0, -1.3]),
+    "lunge": _pose(j1=[-1.1, 0, 0.1], j4=[1.2, 0, 0], j2=[0.4, 0, -0.1], j5=[0.4, 0, 0], j16=[0, 0, 0.6],
+                   j17=[0, 0, -0.6]),
+    "kneeling": _pose(j1=[-0.1, 0, 0.1], j4=[2.0, 0, 0], j2=[-1.5, 0, -0.1], j5=[1.6, 0, 0], j7=[0.4, 0, 0]),
+    "kick": _pose(j1=[-1.5, 0, 0.1], j4=[0.3, 0, 0], j16=[0, 0, 0.9], j17=[-0.5, 0, -0.6], j3=[-0.2, 0, 0]),
+    "sitting_floor": _pose(j1=[-1.6, 0, 0.4], j2=[-1.6, 0, -0.4], j4=[1.0, 0, 0], j5=[1.0, 0, 0],
+                           j16=[-0.8, 0, 0.2], j17=[-0.8, 0, -0.2], j3=[0.3, 0, 0]),
+    "throwing": _pose(j16=[-0.4, 0.3, 1.4], j17=[-1.0, 0, -0.4], j3=[0, 0.4, 0], j6=[0, 0.2, 0],
+                      j1=[-0.4, 0, 0.2], j2=[0.3, 0, -0.2], j4=[0.5, 0, 0]),
 }
+
+# Left/right joint pairs (SMPL indices 1..23) for mirroring a pose across the body's sagittal plane.
+_MIRROR_PAIRS = [(1, 2), (4, 5), (7, 8), (10, 11), (13, 14), (16, 17), (18, 19), (20, 21), (22, 23)]
+
+
+def mirror_pose(pose: np.ndarray) -> np.ndarray:
+    """The (69,) pose mirrored left <-> right: the joints of each pair swap, and a rotation vector (x, y, z)
+    becomes (x, -y, -z) (reflection across the body's x = 0 plane)."""
+    p = np.asarray(pose, dtype=np.float64).reshape(23, 3).copy()
+    for a, b in _MIRROR_PAIRS:
+        p[[a - 1, b - 1]] = p[[b - 1, a - 1]]
+    p[:, 1:] *= -1
+    return p.reshape(-1)
 
 
 def sample_poses(n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 69) body poses: half key poses with jitter, half uniform within the anatomical bounds (shrunk)."""
+    """(n, 69) body poses: 45% key poses with jitter, 20% blends of two key poses, 35% uniform within the
+    anatomical bounds (shrunk); half of them mirrored left <-> right, so asymmetric key poses come both ways."""
     keys = np.stack(list(KEY_POSES.values()))
     poses = np.empty((n, NUM_BODY_POSE))
     for i in range(n):
         uniform = rng.uniform(POSE_LOW, POSE_HIGH)
-        if rng.random() < 0.5:
+        r = rng.random()
+        if r < 0.65:
             base = keys[rng.integers(len(keys))]
+            if r >= 0.45:
+                base = base + rng.uniform(0, 1) * (keys[rng.integers(len(keys))] - base)
             pose = base + rng.uniform(0.0, 0.35) * (uniform - base) * rng.uniform(0, 1, NUM_BODY_POSE)
         else:
             pose = uniform * rng.uniform(0.3, 0.9)
+        if rng.random() < 0.5:
+            pose = mirror_pose(pose)
         pose = np.clip(pose, POSE_LOW, POSE_HIGH)
         for j in (18, 19):  # elbow flexion about the forearm's swing axis (outside the per-axis box)
             pose[(j - 1) * 3:j * 3] += _elbow(j, rng.uniform(0.0, 2.0))
@@ -133,6 +168,26 @@ def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: 
                           body_model.faces) for i in range(n)]
 
 
+def warp_body(body: SyntheticBody, rng: np.random.Generator, proportions: float = 0.06,
+              bumps: int = 8, amplitude: float = 0.015) -> SyntheticBody:
+    """The same body with other proportions and a different surface: real people are not Anny's shape space.
+
+    Per-axis scales of the body's own frame (log-normal, sd ``proportions``: wider, slimmer, deeper), then a
+    smooth displacement field, a sum of ``bumps`` Gaussian blobs (radius 8-25 cm) each moving the surface by a
+    random vector (sd ``amplitude`` metres). The field moves the body, so the template targets follow it."""
+    v = body.vertices.astype(np.float64)
+    yaw = yaw_matrix(float(body.global_orient[1]))
+    centre = v.mean(0)
+    local = (v - centre) @ yaw  # into the body's own frame (facing +Z)
+    local = local * np.exp(rng.normal(0.0, proportions, 3))
+    centres = local[rng.integers(len(local), size=bumps)]
+    radius = rng.uniform(0.08, 0.25, bumps)
+    w = np.exp(-((local[:, None] - centres[None]) ** 2).sum(-1) / (2 * radius ** 2))  # (V, bumps)
+    local = local + w @ rng.normal(0.0, amplitude, (bumps, 3))
+    warped = local @ yaw.T + centre
+    return SyntheticBody(body.betas, body.body_pose, body.global_orient, warped.astype(np.float32), body.faces)
+
+
 @dataclass
 class ScanOptions:
     num_points: int = 6000
@@ -140,6 +195,7 @@ class ScanOptions:
     partial: bool = False  # single-view: keep the points facing a random camera
     clutter: float = 0.0  # fraction of extra clutter points (floor patch and blobs)
     cloth: float = 0.0  # metres, amplitude of smooth outward offsets
+    holes: int = 0  # spherical holes (radius 3-10 cm) cut out of the surface, as real scanners leave
 
 
 @dataclass
@@ -170,6 +226,12 @@ def make_scan(body: SyntheticBody, opts: ScanOptions, rng: np.random.Generator) 
         pts, nearest = pts[keep], nearest[keep]
         sel = rng.permutation(len(pts))[:opts.num_points]
         pts, nearest = pts[sel], nearest[sel]
+    if opts.holes > 0:
+        centres = pts[rng.integers(len(pts), size=opts.holes)]
+        radius = rng.uniform(0.03, 0.10, opts.holes)
+        keep = (np.linalg.norm(pts[:, None] - centres[None], axis=2) > radius).all(1)
+        if keep.sum() > 0.5 * len(pts):
+            pts, nearest = pts[keep], nearest[keep]
     pts = pts + rng.normal(0.0, opts.noise, pts.shape)
     if opts.clutter > 0:
         k = int(opts.clutter * len(pts))
@@ -192,4 +254,5 @@ def random_scan_options(rng: np.random.Generator) -> ScanOptions:
         partial=bool(0.6 < r < 0.75),
         clutter=float(rng.uniform(0.05, 0.2)) if 0.75 < r < 0.87 else 0.0,
         cloth=float(rng.uniform(0.01, 0.03)) if r > 0.87 else 0.0,
+        holes=int(rng.integers(0, 5)) if rng.random() < 0.4 else 0,
     )

@@ -124,3 +124,11 @@ def build_template(v_template: np.ndarray, faces: np.ndarray, k: int = NUM_TEMPL
     order = np.argsort([-v_template[indices[best == s], 1].mean() for s in range(num_segments)])
     segments = np.argsort(order)[best]
     return Template(indices.astype(np.int64), segments.astype(np.int64), v_template[indices].astype(np.float32))
+
+
+def vertex_segments(template: Template, v_template: np.ndarray) -> np.ndarray:
+    """(V,) segment of every body-model vertex: the segment of the nearest template point on the rest mesh."""
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(template.points).query(np.asarray(v_template, np.float64))
+    return template.segments[nearest]

@@ -17,10 +17,12 @@ import numpy as np
 import torch
 
 from model.body_model import BodyModel, load_body_model
-from model.checkpoint import body_model_fingerprint, save_checkpoint
+from model.checkpoint import CheckpointMismatch, body_model_fingerprint, load_checkpoint, save_checkpoint
 from model.network import LVD16, NetworkConfig, clamp_offsets, distance_grid
+from model.nficp import start_points
+from model.runtime import apply_thread_cap, resolve_device
 from model.scan_io import normalize
-from model.synthetic import make_bodies, make_scan, random_scan_options, yaw_matrix, ScanOptions
+from model.synthetic import make_bodies, make_scan, random_scan_options, warp_body, yaw_matrix, ScanOptions
 from model.template import Template, build_template
 
 
@@ -30,12 +32,6 @@ class Example:
     queries: np.ndarray  # (Q, 3) normalised
     targets: np.ndarray  # (690, 3) posed template points, normalised
     scan: np.ndarray  # (N, 3) normalised scan points
-
-
-def start_points(template: Template, yaw: float = 0.0) -> np.ndarray:
-    """(690, 3) where vertex descent starts: the rest template, centred on its bbox, largest side 1, yawed."""
-    pts, _ = normalize(template.points)
-    return pts @ yaw_matrix(yaw).T
 
 
 def make_example(body, template: Template, cfg: NetworkConfig, rng: np.random.Generator,
@@ -68,19 +64,15 @@ def offset_loss(net: LVD16, grid, queries, targets) -> torch.Tensor:
     return (pred - true).abs().mean()
 
 
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda asked for, but no CUDA device is available")
-    return torch.device(device)
-
-
 def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, batch: int = 4,
           lr: float = 3e-4, device: str = "auto", seed: int = 0, cfg: NetworkConfig | None = None,
           num_queries: int = 1500, export: str | Path | None = None, log_every: int = 10,
-          save_every: int = 50, body_model: BodyModel | None = None) -> dict:
+          save_every: int = 50, body_model: BodyModel | None = None, init: str | Path | None = None) -> dict:
     """Train (or resume from ``out_dir/last.pt``) until ``steps`` or ``minutes`` run out.
+
+    ``init``: a shipped checkpoint whose weights (and network configuration) a new run starts from, with a
+    fresh optimiser; ignored when ``out_dir/last.pt`` exists (the run resumes instead). This is how a run goes
+    on across machines: the optimiser state is not committed, the shipped weights are.
 
     Writes ``out_dir/last.pt`` (weights, optimiser, RNG state) every ``save_every`` steps,
     ``out_dir/log.jsonl`` (one line per ``log_every`` steps), and at the end the shippable checkpoint at
@@ -88,16 +80,27 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    apply_thread_cap()
     dev = resolve_device(device)
     body_model = body_model or load_body_model()
     template = build_template(body_model.v_template.numpy(), body_model.faces)
     cfg = cfg or NetworkConfig()
     torch.manual_seed(seed)
+    init_meta: dict = {}
+    last = out / "last.pt"
+    if init is not None and not last.exists():
+        start = load_checkpoint(init, body_model=body_model)
+        if start.template.fingerprint != template.fingerprint:
+            raise CheckpointMismatch(f"{init}: trained for another template")
+        cfg = start.network.cfg
+        init_meta = {"init_from": start.id, "init_steps": int(start.meta.get("steps", 0))
+                     + int(start.meta.get("init_steps", 0))}
     net = LVD16(cfg, template.segments).to(dev)
+    if init_meta:
+        net.load_state_dict(start.network.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     rng = np.random.default_rng(seed)
     step, elapsed = 0, 0.0
-    last = out / "last.pt"
     if last.exists():
         state = torch.load(last, map_location=dev, weights_only=False)
         net.load_state_dict(state["net"])
@@ -106,6 +109,7 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
         torch.set_rng_state(state["torch_rng"])
         step, elapsed = state["step"], state["elapsed"]
         cfg = NetworkConfig.from_dict(state["config"])
+        init_meta = state.get("init_meta", {})
     log = open(out / "log.jsonl", "a")
     started = time.time() - elapsed
     deadline = None if minutes is None else time.time() + minutes * 60
@@ -118,7 +122,7 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
             frac = max(frac, (time.time() - started) / (time.time() - started + deadline - time.time()))
         for group in opt.param_groups:
             group["lr"] = lr * (0.1 + 0.45 * (1 + np.cos(np.pi * min(frac, 1.0))))
-        bodies = make_bodies(body_model, batch, rng, split="train")
+        bodies = [warp_body(b, rng) for b in make_bodies(body_model, batch, rng, split="train")]
         examples = [make_example(b, template, cfg, rng, num_queries=num_queries) for b in bodies]
         loss = offset_loss(net, *batch_tensors(examples, dev))
         opt.zero_grad(set_to_none=True)
@@ -132,22 +136,23 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
             log.flush()
             running = []
         if step % save_every == 0 or step >= steps:
-            _save_state(last, net, opt, rng, step, time.time() - started, cfg)
-    _save_state(last, net, opt, rng, step, time.time() - started, cfg)
+            _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta)
+    _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta)
     log.close()
     meta = {"body_model": body_model.name, "body_model_fingerprint": body_model_fingerprint(body_model),
             "steps": step, "batch": batch, "num_queries": num_queries, "lr": lr, "seed": seed,
             "train_wall_s": round(time.time() - started, 1), "device": str(dev),
-            "torch_threads": torch.get_num_threads()}
+            "torch_threads": torch.get_num_threads(), **init_meta}
     ckpt_id = save_checkpoint(export or out / "lvd16.pt", net.cpu(), template, meta)
     return dict(meta, id=ckpt_id)
 
 
-def _save_state(path: Path, net, opt, rng, step: int, elapsed: float, cfg: NetworkConfig) -> None:
+def _save_state(path: Path, net, opt, rng, step: int, elapsed: float, cfg: NetworkConfig,
+                init_meta: dict | None = None) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(), "step": step, "elapsed": elapsed,
-                "config": cfg.to_dict()}, tmp)
+                "config": cfg.to_dict(), "init_meta": init_meta or {}}, tmp)
     tmp.replace(path)
 
 
@@ -159,5 +164,5 @@ def export_checkpoint(run_dir: str | Path, path: str | Path, body_model: BodyMod
     net = LVD16(NetworkConfig.from_dict(state["config"]), template.segments)
     net.load_state_dict(state["net"])
     meta = {"body_model": body_model.name, "body_model_fingerprint": body_model_fingerprint(body_model),
-            "steps": state["step"], "train_wall_s": round(state["elapsed"], 1)}
+            "steps": state["step"], "train_wall_s": round(state["elapsed"], 1), **state.get("init_meta", {})}
     return save_checkpoint(path, net, template, meta)

@@ -40,7 +40,7 @@ def _train(args) -> int:
     from model.train import train
 
     summary = train(args.out, steps=args.steps, minutes=args.minutes, batch=args.batch, lr=args.lr,
-                    device=args.device, seed=args.seed, export=args.export)
+                    device=args.device, seed=args.seed, export=args.export, init=args.init)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -118,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--export", default=None, help="where to write the shippable checkpoint")
+    p.add_argument("--init", default=None,
+                   help="start a new run from this checkpoint's weights (fresh optimiser), e.g. the shipped "
+                        "model/checkpoints/lvd16.pt; ignored when --out already holds a run to resume")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("evaluate", help="the ablation table on the held-out synthetic set")

@@ -114,11 +114,25 @@ def test_checkpoint_refuses_another_body_model(tmp_path):
         load_checkpoint(body_model=load_body_model(path))
 
 
-def test_shipped_body_model_is_rebuilt_bit_for_bit_from_anny():
-    """The free model is deterministic: rebuilding it from Anny gives the shipped arrays (first build ~1 min)."""
+def test_shipped_body_model_is_rebuilt_from_anny():
+    """The free model is deterministic: rebuilding it from Anny gives the shipped arrays (first build ~1 min).
+
+    The one machine-dependent part is Anny's own triangulation: it splits each quad along its shorter
+    diagonal, and a quad whose diagonals tie to the last bit is split either way depending on the CPU's float
+    rounding (seen: 6 quads of 13,710 on one machine). Such a quad must still be the same quad."""
     from model.anny_smpl import build_anny_smpl
 
     rebuilt = build_anny_smpl()
     shipped = read_smpl_arrays(DEFAULT_BODY_MODEL)
-    for key in ("v_template", "shapedirs", "J_regressor", "weights", "f"):
+    for key in ("v_template", "shapedirs", "J_regressor", "weights"):
         assert np.allclose(rebuilt[key], shipped[key], atol=1e-6), key
+    a, b = rebuilt["f"], shipped["f"]
+    assert a.shape == b.shape
+    rows = np.flatnonzero((a != b).any(axis=1))
+    assert len(rows) < 0.01 * len(a)
+    # differing triangles come in consecutive pairs, each pair one quad split along the other diagonal
+    first, second = rows[0::2], rows[1::2]
+    assert len(first) == len(second) and (second == first + 1).all()
+    for i in first:
+        quad = set(a[i]) | set(a[i + 1])
+        assert len(quad) == 4 and quad == set(b[i]) | set(b[i + 1]), i

@@ -1,6 +1,7 @@
 """End to end through the command line, with the shipped checkpoint and the real stages."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,10 @@ NFICP = [sys.executable, "-m", "nficp.cli"]
 
 
 def run(*args, timeout=300):
-    return subprocess.run([*NFICP, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    # one torch thread, as the tests themselves use: CI has two cores and pytest holds one of them
+    env = {**os.environ, "NFICP_THREADS": os.environ.get("NFICP_THREADS", "1")}
+    return subprocess.run([*NFICP, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                          env=env)
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +36,10 @@ def test_register_writes_the_contracted_files(registered):
     p = result["parameters"]
     assert len(p["betas"]) == 10 and len(p["body_pose"]) == 69 and len(p["global_orient"]) == 3
     assert len(p["transl"]) == 3 and np.isfinite(p["scale"])
-    for stage in ("load", "normalize", "nficp", "descent", "fit", "refine", "correspond", "write", "total"):
+    for stage in ("load", "normalize", "orient", "nficp", "fit", "refine", "correspond", "write", "total"):
         assert result["timings_s"][stage] >= 0
+    q = result["metrics"]["quality"]  # the quality score users and the service read
+    assert q["ok"] and q["scan_within_2cm"] > 0.9 and q["labelled_clutter"] < 0.02
     mesh = trimesh.load(registered / "registered.ply", process=False)
     assert mesh.vertices.shape == (13718, 3)
     corr = np.load(registered / "correspondences.npz")

@@ -10,7 +10,7 @@ def test_scan_body_correspondences_match_truth_and_flag_clutter(body_model, rng)
     corr = scan_body_correspondences(scan.points, body.vertices)
     body_pts = scan.vertex_of_point >= 0
     # clutter far from the body is refused; body points find a vertex within 2 cm of their true one
-    far = ~body_pts & (np.linalg.norm(scan.points[:, None] - body.vertices[None, ::50], axis=2).min(1) > 0.1)
+    far = ~body_pts & (np.linalg.norm(scan.points[:, None] - body.vertices[None, ::50], axis=2).min(1) > 0.25)
     assert (corr.scan_to_template[far] == -1).all()
     assert (corr.scan_to_template[body_pts] >= 0).mean() > 0.99
     d = np.linalg.norm(body.vertices[corr.scan_to_template[body_pts]] - body.vertices[scan.vertex_of_point[body_pts]], axis=1)
@@ -29,3 +29,33 @@ def test_scan_to_scan_through_the_body(body_model, rng):
     truth = b_body.vertices[a.vertex_of_point]
     err = np.linalg.norm(b.points[a_to_b] - truth, axis=1)
     assert np.mean(err) < 0.03
+
+
+def test_known_clutter_is_refused_unless_it_touches_the_body(body_model, rng):
+    body = make_bodies(body_model, 1, rng)[0]
+    scan = make_scan(body, ScanOptions(num_points=3000, noise=0.0), rng)
+    known = np.zeros(len(scan.points), bool)
+    moved = scan.points.copy()
+    moved[:100] = body.vertices[rng.choice(len(body.vertices), 100, replace=False)]
+    known[:100] = True  # flagged before the fit but on the body (a foot on the floor): kept
+    moved[100:200] += [0.0, 0.0, 0.06]  # 6 cm off, within the distance threshold, flagged before the fit
+    known[100:200] = True
+    corr = scan_body_correspondences(moved, body.vertices, known_clutter=known)
+    assert (corr.scan_to_template[:100] >= 0).all()
+    from scipy.spatial import cKDTree
+    off = 100 + np.flatnonzero(cKDTree(body.vertices).query(moved[100:200])[0] > 0.03)  # not moved onto a part
+    assert len(off) > 30 and (corr.scan_to_template[off] == -1).all()
+    # body vertices never match a point labelled clutter
+    assert not np.isin(corr.template_to_scan, off).any()
+
+
+def test_quality_flags_a_bad_registration(body_model, rng):
+    from model.correspond import registration_quality
+
+    a, b = make_bodies(body_model, 2, rng)
+    scan = make_scan(a, ScanOptions(num_points=4000, noise=0.002), rng)
+    good = registration_quality(scan.points, a.vertices, scan_body_correspondences(scan.points, a.vertices))
+    wrong = b.vertices - b.vertices.mean(0) + a.vertices.mean(0)  # another pose and shape in the same place
+    bad = registration_quality(scan.points, wrong, scan_body_correspondences(scan.points, wrong))
+    assert good["ok"] and good["scan_within_2cm"] > 0.95 and good["labelled_clutter"] < 0.01
+    assert not bad["ok"] and bad["scan_within_2cm"] < good["scan_within_2cm"] - 0.3

@@ -61,3 +61,17 @@ def test_train_command_is_resumable_and_exports_a_loadable_checkpoint(tmp_path, 
     assert steps == [1, 2, 3, 4]
     ckpt = load_checkpoint(out / "lvd16.pt", body_model=body_model)
     assert ckpt.network.cfg.grid == 16 and ckpt.meta["steps"] == 4 and ckpt.id.startswith("lvd16-")
+
+
+def test_a_new_run_can_start_from_a_shipped_checkpoint(tmp_path, body_model):
+    first = tmp_path / "first"
+    train(first, steps=1, batch=1, cfg=SMALL, num_queries=100, device="cpu")
+    start = load_checkpoint(first / "lvd16.pt", body_model=body_model)
+    out = tmp_path / "second"
+    summary = train(out, steps=1, batch=1, num_queries=100, device="cpu", init=first / "lvd16.pt", lr=0.0)
+    assert summary["init_from"] == start.id and summary["init_steps"] == 1
+    resumed = load_checkpoint(out / "lvd16.pt", body_model=body_model)
+    assert resumed.network.cfg == start.network.cfg  # the configuration comes with the weights
+    # lr 0: Adam moves nothing, so the new run holds exactly the weights it started from
+    for k, v in start.network.state_dict().items():
+        assert torch.equal(v, resumed.network.state_dict()[k]), k

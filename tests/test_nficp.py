@@ -4,7 +4,7 @@ import torch
 from model.nficp import encode_scan, nficp_loss, nficp_refine, vertex_descent
 from model.scan_io import normalize
 from model.synthetic import ScanOptions, make_bodies, make_scan
-from model.train import start_points
+from model.nficp import start_points
 
 
 def _heldout_scan(body_model, seed=3):
@@ -41,3 +41,37 @@ def test_vertex_descent_brings_the_template_onto_the_scan(engine, body_model):
     err_end = np.linalg.norm(result.points - truth, axis=1).mean()
     assert err_end < 0.5 * err_start
     assert result.residual < 0.02
+
+
+def test_votes_from_the_scan_points_place_the_template_on_the_body(engine, body_model):
+    from model.nficp import vote_template_points
+
+    body, pts, norm = _heldout_scan(body_model, seed=5)
+    net, tpl = engine.checkpoint.network, engine.checkpoint.template
+    vote = vote_template_points(net, encode_scan(net, pts), pts, segments=tpl.segments)
+    truth = norm.apply(body.vertices[tpl.indices])
+    err = np.linalg.norm(vote.points - truth, axis=1)
+    start_err = np.linalg.norm(start_points(tpl) - truth, axis=1).mean()
+    assert np.median(err) < 0.25 * start_err  # about 5 cm on a 1.7 m body, from ~30 cm at the rest template
+    assert vote.labels.shape == (len(pts),) and vote.confidence.shape == (len(tpl.indices),)
+    assert ((vote.confidence >= 0) & (vote.confidence <= 1)).all()
+    # the eq. 5 labels mostly name a template point of the right body part
+    labelled = tpl.segments[vote.labels]
+    true_seg = tpl.segments[np.argmin(np.linalg.norm(pts[:, None] - truth[None], axis=2), axis=1)]
+    assert (labelled == true_seg).mean() > 0.6
+
+
+def test_a_segment_no_scan_point_is_labelled_with_gets_no_confidence(engine, body_model):
+    from model.nficp import vote_template_points
+
+    _, pts, _ = _heldout_scan(body_model, seed=6)
+    net, tpl = engine.checkpoint.network, engine.checkpoint.template
+    feats = encode_scan(net, pts)
+    free = vote_template_points(net, feats, pts, segments=tpl.segments)
+    # template points that no scan point is labelled with, put in a segment of their own: no witnesses
+    segs = tpl.segments.copy()
+    lonely = np.setdiff1d(np.arange(len(segs)), free.labels)
+    assert len(lonely) > 0
+    segs[lonely] = segs.max() + 1
+    voted = vote_template_points(net, feats, pts, segments=segs)
+    assert (voted.confidence[lonely] == 0).all() and (free.confidence[lonely] > 0).any()

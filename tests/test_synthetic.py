@@ -36,3 +36,43 @@ def test_scans_know_their_truth(body_model, rng):
     assert len(partial.points) <= 3000
     # one side is missing: its extent along some horizontal direction shrinks less than the full body's
     assert len(partial.points) > 500
+
+
+def test_mirrored_poses_mirror_the_body(body_model, rng):
+    import torch
+
+    from model.synthetic import KEY_POSES, mirror_pose
+
+    pose = KEY_POSES["throwing"]
+    assert np.allclose(mirror_pose(mirror_pose(pose)), pose)
+    zeros = torch.zeros(1, 3)
+    out = [body_model(torch.zeros(1, 10), torch.as_tensor(p, dtype=torch.float32)[None], zeros).vertices[0].numpy()
+           for p in (pose, mirror_pose(pose))]
+    flipped = out[1] * [-1.0, 1.0, 1.0]  # reflect across the body's x = 0 plane
+    from scipy.spatial import cKDTree
+    d = cKDTree(flipped).query(out[0])[0]
+    assert np.median(d) < 0.01  # the mirrored pose is the reflected body (up to the mesh's own asymmetry)
+    assert np.median(np.linalg.norm(out[1] - out[0], axis=1)) > 0.05  # and a different pose
+
+
+def test_warped_bodies_change_shape_smoothly(body_model, rng):
+    from model.synthetic import warp_body
+
+    body = make_bodies(body_model, 1, rng)[0]
+    warped = warp_body(body, rng)
+    moved = np.linalg.norm(warped.vertices - body.vertices, axis=1)
+    assert 0.005 < np.median(moved) < 0.1
+    # smooth: neighbouring vertices move alike (edges stretch by little compared with how far they move)
+    e = body.faces[:, :2]
+    stretch = np.abs(np.linalg.norm(warped.vertices[e[:, 0]] - warped.vertices[e[:, 1]], axis=1)
+                     - np.linalg.norm(body.vertices[e[:, 0]] - body.vertices[e[:, 1]], axis=1))
+    assert np.median(stretch) < 0.1 * np.median(moved)
+
+
+def test_scans_with_holes_lose_surface_but_keep_their_truth(body_model, rng):
+    body = make_bodies(body_model, 1, rng)[0]
+    full = make_scan(body, ScanOptions(num_points=4000, noise=0.0), np.random.default_rng(1))
+    holed = make_scan(body, ScanOptions(num_points=4000, noise=0.0, holes=4), np.random.default_rng(1))
+    assert len(holed.points) < len(full.points)
+    d = np.linalg.norm(holed.points - body.vertices[holed.vertex_of_point], axis=1)
+    assert np.median(d) < 0.02

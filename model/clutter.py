@@ -1,0 +1,116 @@
+"""Clutter: what in a scan is not the person (a floor, furniture, a box beside them), found before the
+network sees the scan.
+
+The network normalises a scan by its bounding box, so a 2 m floor under a person shrinks the person to a
+third of the size it was trained on, and the fit then spends itself on points no body can explain. Two
+geometric cues, both in the metric Y-up frame:
+
+- ``floor_mask``: the dominant plane facing up (normal within ``max_tilt`` of +Y) at the bottom of the scan,
+  accepted only if it spans more than a person's footprint (``min_extent`` in both horizontal directions);
+- ``component_mask``: connected components at ``link`` metres; pieces much smaller than the largest one that
+  do not touch it (a box, a chair, scanner noise) are clutter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+
+def floor_mask(points: np.ndarray, tol: float = 0.015, max_tilt_deg: float = 15.0, min_extent: float = 0.8,
+               min_share: float = 0.03, min_fill: float = 0.4, iters: int = 500, seed: int = 0) -> np.ndarray:
+    """(N,) True for points (N, 3) on (or below) a floor plane; all False when there is none."""
+    pts = np.asarray(points, np.float64)
+    n = len(pts)
+    none = np.zeros(n, bool)
+    if n < 50:
+        return none
+    rng = np.random.default_rng(seed)
+    low = pts[pts[:, 1] <= np.quantile(pts[:, 1], 0.3)]  # a floor lies under the person
+    low = low[rng.permutation(len(low))[:4000]]
+    cos_tilt = np.cos(np.radians(max_tilt_deg))
+    # Candidates: the level plane at the densest height (the common case: up is known), then RANSAC planes.
+    hist, edges = np.histogram(low[:, 1], bins=max(1, int(np.ptp(low[:, 1]) / tol) + 1))
+    level = np.array([0.0, 0.5 * (edges[hist.argmax()] + edges[hist.argmax() + 1]), 0.0])
+    candidates = [(np.array([0.0, 1.0, 0.0]), level)]
+    for _ in range(iters):
+        a, b, c = low[rng.choice(len(low), 3, replace=False)]
+        normal = np.cross(b - a, c - a)
+        norm = np.linalg.norm(normal)
+        if norm < 1e-9:
+            continue
+        normal = normal / norm * np.sign(normal[1] or 1.0)
+        if normal[1] >= cos_tilt:
+            candidates.append((normal, a))
+    counts = [int((np.abs((low - a) @ normal) <= tol).sum()) for normal, a in candidates]
+    for i in np.argsort(counts)[::-1][:5]:  # the best-supported planes that pass as a floor
+        normal, a = candidates[i]
+        height = (pts - a) @ normal
+        if _is_floor(pts, height, normal, tol, min_extent, min_share, min_fill):
+            return height <= tol
+    return none
+
+
+def _is_floor(pts: np.ndarray, height: np.ndarray, normal: np.ndarray, tol: float, min_extent: float,
+              min_share: float, min_fill: float) -> bool:
+    """Whether the points within ``tol`` of a plane (signed ``height`` (N,)) make a floor under the scan."""
+    on = np.abs(height) <= tol
+    if on.sum() < min_share * len(pts):
+        return False
+    if (height < -tol).mean() > 0.02:  # not at the bottom: much of the scan would be under it
+        return False
+    # Extent along two directions in the plane: a floor is wider than any footprint, and fills its extent
+    # (spread legs or a lying body that happen to be flat do not).
+    u = np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    flat = pts[on]
+    fu, fv = flat @ u, flat @ v
+    if min(np.ptp(fu), np.ptp(fv)) < min_extent:
+        return False
+    cells = np.unique(np.stack([np.floor((fu - fu.min()) / 0.1), np.floor((fv - fv.min()) / 0.1)], 1), axis=0)
+    return len(cells) >= min_fill * (np.ptp(fu) / 0.1 + 1) * (np.ptp(fv) / 0.1 + 1)
+
+
+def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0.5, min_gap: float = 0.15,
+                   max_points: int = 20000) -> np.ndarray:
+    """(N,) True for points (N, 3) in connected pieces (points closer than ``link`` metres are linked) that
+    hold fewer than ``keep_ratio`` of the largest piece's points and lie more than ``min_gap`` metres from it
+    (a partial view breaks a body into nearby pieces: those stay). The scan is linked on a subsample of at
+    most ``max_points``; every point takes the piece of its nearest subsample point."""
+    pts = np.asarray(points, np.float64)
+    n = len(pts)
+    if n < 10:
+        return np.zeros(n, bool)
+    step = max(1, n // max_points)
+    sub = pts[::step]
+    pairs = cKDTree(sub).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(sub), len(sub)))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    main = int(sizes.argmax())
+    small = sizes < keep_ratio * sizes.max()
+    main_tree = cKDTree(sub[labels == main])
+    for piece in np.flatnonzero(small):
+        if main_tree.query(sub[labels == piece])[0].min() <= min_gap:
+            small[piece] = False
+    sub_clutter = small[labels]
+    if step == 1:
+        return sub_clutter
+    _, nearest = cKDTree(sub).query(pts)
+    return sub_clutter[nearest]
+
+
+def clutter_mask(points: np.ndarray) -> np.ndarray:
+    """(N,) True for points (N, 3), metric Y-up frame, judged not part of the person (floor, then small
+    disconnected pieces of what is left)."""
+    pts = np.asarray(points, np.float64)
+    mask = floor_mask(pts)
+    rest = np.flatnonzero(~mask)
+    if len(rest):
+        mask[rest[component_mask(pts[rest])]] = True
+    if mask.mean() > 0.8:  # the "clutter" would be most of the scan: trust the scan instead
+        return np.zeros(len(pts), bool)
+    return mask

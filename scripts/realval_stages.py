@@ -1,0 +1,145 @@
+"""Real-shape accuracy stage by stage: the reference scorer's scans, registered in-process.
+
+    NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py [--realval ../shared/realval] [--variant clean]
+        [--shapes 8,11] [--options '{"screen_yaws": 4}'] [--checkpoint PATH] [--json OUT]
+
+The scans are made exactly as ``score.py`` makes them (same seed, same order, its own ``make_scan``), and
+registered by ``register_scan`` with the given options. Every ordered pair is scored as ``score.py`` does
+(mean and median error in cm, Corr@2/5/10% of 1.8 m; a point labelled clutter counts 1 m) after each stage:
+
+- ``template``: the 690 points the field gives (each scan point takes the nearest one);
+- ``fit``: the body fitted to those points (before refinement);
+- ``refine``: the final registration (what ``nficp register`` writes).
+
+For validation only: the shapes stay outside the repository, and nothing here trains on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from model.correspond import scan_body_correspondences
+from model.pipeline import load_engine, register_scan
+from model.scan_io import Scan
+
+STAGES = ("template", "fit", "refine")
+
+
+def load_scorer(realval: Path):
+    spec = importlib.util.spec_from_file_location("realval_score", realval / "score.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def stage_correspondences(reg, scan_points: np.ndarray, template_indices: np.ndarray) -> dict:
+    """(scan_to_template, template_to_scan) after each stage, as body-model vertex ids / scan point ids."""
+    out = {}
+    tp = reg.template_points
+    s2t = template_indices[cKDTree(tp).query(scan_points)[1]]
+    t2s = np.full(int(template_indices.max()) + 1, -1)
+    t2s[template_indices] = cKDTree(scan_points).query(tp)[1]
+    out["template"] = (s2t, t2s)
+    c = scan_body_correspondences(scan_points, reg.fitted_vertices)
+    out["fit"] = (c.scan_to_template, c.template_to_scan)
+    c = reg.correspondences
+    out["refine"] = (c.scan_to_template, c.template_to_scan)
+    return out
+
+
+def pair_errors(a: dict, b: dict, stage: str) -> np.ndarray:
+    """Errors (m) of the reference points of A mapped into B, as score.py computes them."""
+    s2t, _ = a["corr"][stage]
+    _, t2s = b["corr"][stage]
+    ja = a["scan_of_orig"][a["gt"]]
+    ok = ja >= 0
+    t = np.where(ok, s2t[np.maximum(ja, 0)], -1)
+    ok &= t >= 0
+    jb = np.where(ok, t2s[np.maximum(t, 0)], -1)
+    ok &= jb >= 0
+    ob = np.where(ok, b["orig_of_scan"][np.maximum(jb, 0)], -1)
+    ok &= ob >= 0
+    e = np.where(ok, np.linalg.norm(b["v"][np.maximum(ob, 0)] - b["v"][b["gt"]], axis=1), 1.0)
+    return e[ja >= 0]
+
+
+def summarise(e: np.ndarray) -> dict:
+    d = 1.8
+    return {"mean_cm": round(float(e.mean() * 100), 2), "median_cm": round(float(np.median(e) * 100), 2),
+            "corr_2pct": round(float((e <= 0.02 * d).mean() * 100), 1),
+            "corr_5pct": round(float((e <= 0.05 * d).mean() * 100), 1),
+            "corr_10pct": round(float((e <= 0.10 * d).mean() * 100), 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--realval", default="../shared/realval")
+    ap.add_argument("--variant", default="clean")
+    ap.add_argument("--shapes", default="")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--options", default="{}", help="registration options, JSON")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    realval = Path(a.realval)
+    scorer = load_scorer(realval)
+    names = sorted((p.stem for p in realval.glob("*.npz")), key=int)
+    if a.shapes:  # the scans must come from the same random stream as score.py: draw all, keep some
+        keep = set(a.shapes.split(","))
+    else:
+        keep = set(names)
+    engine = load_engine(a.checkpoint)
+    options = json.loads(a.options)
+    tpl = engine.checkpoint.template.indices
+    rng = np.random.default_rng(a.seed)
+    shapes, rows = {}, []
+    for k in names:
+        z = np.load(realval / f"{k}.npz")
+        v, f, gt = z["vertices"].astype(np.float64), z["faces"].astype(np.int64), z["smpl_matches"].astype(np.int64)
+        pts, faces, idx = scorer.make_scan(v, f, a.variant, rng)
+        if k not in keep:
+            continue
+        pts = pts.astype(np.float32).astype(np.float64)  # score.py writes float32 PLY files
+        scan = Scan(points=pts, faces=faces, normals=None, file_type="ply")
+        t0 = time.perf_counter()
+        reg = register_scan(engine, scan, options)
+        dt = time.perf_counter() - t0
+        orig_of_scan = np.full(len(pts), -1)
+        orig_of_scan[: len(idx)] = idx
+        scan_of_orig = np.full(len(v), -1)
+        scan_of_orig[idx] = np.arange(len(idx))
+        shapes[k] = {"v": v, "gt": gt, "orig_of_scan": orig_of_scan, "scan_of_orig": scan_of_orig,
+                     "corr": stage_correspondences(reg, pts, tpl)}
+        s2t = reg.correspondences.scan_to_template
+        near = cKDTree(reg.vertices).query(pts[: len(idx)])[0]
+        row = {"shape": k, "seconds": round(dt, 1), "yaw": reg.metrics.get("yaw"),
+               "scan_within_2cm_pct": round(float((near <= 0.02).mean() * 100), 1),
+               "body_points_labelled_clutter_pct": round(float((s2t[: len(idx)] < 0).mean() * 100), 1)}
+        if len(pts) > len(idx):
+            row["clutter_labelled_pct"] = round(float((s2t[len(idx):] < 0).mean() * 100), 1)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    ks = list(shapes)
+    summary = {"variant": a.variant, "shapes": len(ks), "checkpoint_id": engine.checkpoint_id,
+               "options": options, "seconds_per_scan_median": float(np.median([r["seconds"] for r in rows]))}
+    for stage in STAGES:
+        e = np.concatenate([pair_errors(shapes[x], shapes[y], stage) for x in ks for y in ks if x != y])
+        summary[stage] = summarise(e)
+    per_shape = {x: round(float(np.median([pair_errors(shapes[x], shapes[y], "refine").mean()
+                                           for y in ks if y != x])) * 100, 1) for x in ks}
+    summary["refine_mean_cm_by_shape"] = per_shape
+    if a.json:
+        Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,78 @@
+"""The fit's defences against what the field does on real people (docs/BENCHMARKS.md, realval): hands voted
+onto the chest, so that a fit to the 690 points folds the arms onto the torso. Synthetic bodies with known
+truth; the failure is put in by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from model.fitting import BodyParams, PartMatcher, posed_vertices
+from model.pipeline import RegistrationOptions, TemplateEstimate, body_vertices, stage_fit_and_refine
+from model.scan_io import normalize
+from model.synthetic import ScanOptions, SyntheticBody, make_scan
+
+ARM_CHAIN = (18, 19, 20, 21, 22, 23)  # elbows, wrists, hands
+
+
+def _a_pose_body(engine) -> tuple[BodyParams, SyntheticBody]:
+    pose = torch.zeros(1, 69)
+    pose[0, 15 * 3 + 2], pose[0, 16 * 3 + 2] = 0.35, -0.35  # arms a little above the rest A pose, away from the torso
+    params = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([[0.0, 0.6, 0.0]]),
+                        transl=torch.tensor([[0.1, 0.0, -0.2]]), scale=torch.ones(1, 1))
+    verts = body_vertices(engine, params)
+    return params, SyntheticBody(np.zeros(10), pose[0].numpy(), np.array([0, 0.6, 0.0]), verts,
+                                 engine.body_model.faces)
+
+
+def _arm_vertices(engine) -> np.ndarray:
+    w = engine.body_model.smpl.lbs_weights.detach().cpu().numpy()
+    return np.flatnonzero(w[:, list(ARM_CHAIN)].sum(1) > 0.5)
+
+
+def _folded(params: BodyParams) -> BodyParams:
+    """The arms folded onto the chest: shoulders down and forward, elbows bent."""
+    out = params.detach()
+    for j, sign in ((16, 1.0), (17, -1.0)):
+        out.body_pose[0, (j - 1) * 3:(j - 1) * 3 + 3] = torch.tensor([-0.6, 0.0, -0.9 * sign])
+    for j, axis in ((18, [-1.0, -1.0, 0.0]), (19, [-1.0, 1.0, 0.0])):
+        out.body_pose[0, (j - 1) * 3:(j - 1) * 3 + 3] = torch.tensor(axis) / np.sqrt(2) * 2.0
+    return out
+
+
+def test_part_matches_stay_inside_parts():
+    scan = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.1, 0, 0]])
+    verts = torch.tensor([[0.05, 0, 0], [0.95, 0, 0], [5.0, 0, 0]])
+    m = PartMatcher(vertex_labels=np.array([0, 1, -1]), scan_labels=np.array([1, 0, -1]), scan=scan)
+    s2m, m2s = m.match(verts)
+    # scan point 0 (part 1) must take vertex 1 (part 1) though vertex 0 is nearer; the unsure point takes the
+    # nearest vertex that has a part; vertex 2 has no part and no match
+    assert s2m.tolist() == [1, 0, 0]
+    assert m2s.tolist() == [1, 0, -1]
+
+
+def test_an_a_pose_body_whose_hands_were_voted_onto_the_chest_is_fitted_with_its_arms_on_its_arms(engine):
+    truth_params, body = _a_pose_body(engine)
+    rng = np.random.default_rng(3)
+    scan = make_scan(body, ScanOptions(num_points=6000, noise=0.002), rng)
+    pts, norm = normalize(scan.points)
+    tpl = engine.checkpoint.template
+    arms = _arm_vertices(engine)
+    # what the field gives on real people: the template points of the arms where the folded arms would be
+    folded = posed_vertices(engine.body_model, _folded(truth_params)).numpy()
+    voted = norm.apply(folded[tpl.indices])
+    labels = np.argmin(np.linalg.norm(body.vertices[tpl.indices][None] - scan.points[:, None], axis=2), axis=1)
+    est = TemplateEstimate(points=voted, weights=None, yaw=0.0, losses=[0.0], point_labels=labels,
+                           point_offsets=np.zeros(len(pts)))
+
+    def arm_error(opts):
+        out = stage_fit_and_refine(engine, [est], norm, norm.normalized_to_metres(pts), opts, {})
+        v = body_vertices(engine, out.params)
+        return float(np.linalg.norm(v[arms] - body.vertices[arms], axis=1).mean()), out
+
+    plain, _ = arm_error(RegistrationOptions(arm_restarts=False, part_refine_iters=0))
+    guarded, out = arm_error(RegistrationOptions())
+    assert plain > 0.10, plain  # the plain fit and Chamfer keep the arms folded
+    assert guarded < 0.04, (guarded, out.info)
+    assert out.info["refine_start"] != "fit"
+
