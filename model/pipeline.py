@@ -368,10 +368,9 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     surface distance) gets the full refinement. The best estimate wins the same way.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
-    elbows, and no refinement straightens them. Restarting the arms from the rest pose and letting the scan
-    choose costs one part-constrained pass."""
+    elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
+    coarse part-constrained pass per start."""
     best, scores = None, []
-    target, labels_all = None, None
     for est in estimates:
         template_metric = norm.normalized_to_metres(est.points)
         t0 = time.perf_counter()

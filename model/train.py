@@ -22,7 +22,7 @@ from model.network import LVD16, NetworkConfig, clamp_offsets, distance_grid
 from model.nficp import start_points
 from model.runtime import apply_thread_cap, resolve_device
 from model.scan_io import normalize
-from model.synthetic import make_bodies, make_scan, random_scan_options, warp_body, yaw_matrix, ScanOptions
+from model.synthetic import make_bodies, make_scan, random_scan_options, warp_body, ScanOptions
 from model.template import Template, build_template
 
 
