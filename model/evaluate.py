@@ -19,8 +19,8 @@ from scipy.spatial import cKDTree
 from model import metrics
 from model.correspond import scan_body_correspondences, scan_to_scan
 from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_estimate,
-                            stage_fit_and_refine, stage_orient, stage_working_points)
-from model.scan_io import normalize
+                            stage_fit_and_refine, stage_isolate_body, stage_orient, stage_working_points)
+from model.scan_io import Scan
 from model.synthetic import EVAL_SEED, ScanOptions, make_bodies, make_scan
 
 SCAN_KINDS = {
@@ -48,8 +48,8 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
     for body in bodies:
         scan = make_scan(body, scan_opts, rng)
         t0 = time.perf_counter()
-        pts_all, norm = normalize(scan.points)
-        pts = stage_working_points(pts_all)
+        body_mask, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), opts)
+        pts = stage_working_points(norm.apply(scan.points[body_mask]))
         gt_template = body.vertices[tpl.indices]
         yaw = stage_orient(engine, pts, norm, opts)[0][1]
         pristine = stage_estimate(engine, pts, yaw, replace(opts, nficp_steps=0))
