@@ -323,11 +323,14 @@ def stage_refine(engine: Engine, params: BodyParams, target: torch.Tensor,
     return params, displacements, info
 
 
-def surface_distance(verts: np.ndarray, points: np.ndarray, kind: str) -> float:
-    """Mean distance between a body (V, 3) and scan points (N, 3) in the direction the scan kind trusts."""
-    s2m = float(cKDTree(verts).query(points)[0].mean())
+def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float = 0.02) -> tuple[float, float]:
+    """How a body (V, 3) lies on scan points (N, 3), metres: (mean distance in the direction the scan kind
+    trusts, share of the points within ``within`` of a body vertex)."""
+    to_body = cKDTree(verts).query(points)[0]
+    s2m = float(to_body.mean())
     m2s = float(cKDTree(points).query(verts[::4])[0].mean())
-    return {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
+    score = {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
+    return score, float((to_body <= within).mean())
 
 
 @dataclass
@@ -337,7 +340,7 @@ class FitOutcome:
     displacements: np.ndarray | None  # (V, 3) for refinement "detail"
     template_metric: np.ndarray  # (690, 3) the field's template points it started from
     info: dict
-    surface_distance: float = float("inf")  # how well the final body lies on the scan (``surface_distance``)
+    surface_distance: float = float("inf")  # how well the final body lies on the scan (``surface_fit``)
     coverage: float = 0.0  # share of the working points within 2 cm of the final body
 
 
@@ -383,18 +386,17 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         tried = []
         for start_name, start in starts:
             params, info = stage_part_refine(engine, start, target, labels, opts)
-            score = surface_distance(body_vertices(engine, params), work_metric, opts.kind)
+            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
             tried.append((score, start_name, params, info))
         score, start_name, params, part_info = min(tried, key=lambda t: t[0])
         params, displacements, ref_info = stage_refine(engine, params, target, opts)
         ref_info["parts"] = part_info
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
         verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
-        score = surface_distance(verts, work_metric, opts.kind)
+        score, coverage = surface_fit(verts, work_metric, opts.kind)
         scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
                        "by_start": {t[1]: round(t[0], 5) for t in tried}})
         if best is None or score < best[0]:
-            coverage = float((cKDTree(verts).query(work_metric)[0] <= 0.02).mean())
             best = (score, FitOutcome(fitted, params, displacements, template_metric,
                                       {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),
                                        "refine": _json_safe(ref_info)}, score, coverage))
