@@ -13,6 +13,8 @@ from pathlib import Path
 from pydantic import AliasChoices, Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, ScanLimits  # torch-free: the one set of caps
+
 DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
 
 
@@ -36,10 +38,25 @@ class Settings(BaseSettings):
     rate_limit_per_minute: int = Field(1200, ge=0, description="Requests per minute per API key (or client "
                                        "address without auth) on /v1; 0 = unlimited.")
     cors_origins: str = Field("", description="Comma-separated allowed CORS origins; empty = CORS off.")
-    max_upload_bytes: int = Field(200_000_000, gt=0, description="Cap on one uploaded scan, in bytes received.")
-    max_points: int = Field(2_000_000, gt=0, description="Cap on the points (vertices) of one scan.")
-    min_points: int = Field(100, gt=0, description="Fewest points a scan may have.")
+    max_upload_bytes: int = Field(MAX_UPLOAD_BYTES, gt=0, description="Cap on one uploaded scan, in bytes "
+                                  "received (the API) and read (the worker's loader).")
+    max_points: int = Field(MAX_POINTS, gt=0, description="Cap on the points (vertices) of one scan, at "
+                            "submit and in the worker.")
+    min_points: int = Field(MIN_POINTS, gt=0, description="Fewest points a scan may have.")
     max_batch_files: int = Field(64, gt=0, description="Most scans in one batch.")
+    max_queued_per_key: int = Field(1000, ge=0, description="Unfinished (queued or running) jobs one API key "
+                                    "(or client address without keys) may have; more are 429 "
+                                    "too_many_queued. 0 = unlimited.")
+    min_free_disk_bytes: int = Field(1_000_000_000, ge=0, description="Free space the data directory must "
+                                     "keep beyond an upload's size; below it uploads are 507 "
+                                     "insufficient_storage.")
+    stale_upload_seconds: int = Field(3600, gt=0, description="Partial uploads (incoming/*.part) untouched "
+                                      "this long are left by a crashed API and are deleted by the sweep.")
+    validation_workers: int = Field(2, gt=0, description="Threads per API process that validate uploads "
+                                    "(off the threadpool that serves polls and /healthz).")
+    gpu_queue: str = Field("", description="Celery queue of GPU workers (e.g. nficp-gpu: start them with "
+                           "NFICP_QUEUE=nficp-gpu NFICP_DEVICE=cuda). Jobs with option device=cuda go there; "
+                           "unset, such jobs are refused (422 device_unavailable).")
     job_retention_seconds: int = Field(7 * 86400, ge=0, description="Seconds a finished (succeeded, failed "
                                        "or canceled) job's record and files are kept; then both are deleted "
                                        "and the job is 404. 0 = keep forever.")
@@ -61,6 +78,9 @@ class Settings(BaseSettings):
                                                 "worker child is replaced once its job ends.")
     engine_load_timeout: float = Field(900.0, gt=0, description="Seconds a job waits for its process's engine.")
     heartbeat_seconds: float = Field(5.0, gt=0, description="How often a worker process says it is alive.")
+    lease_seconds: float = Field(30.0, ge=1, description="Lease of a running job, renewed by its worker every "
+                                 "third of it; once it lapses (the run died) the job is requeued or failed "
+                                 "within about 1.4x this.")
 
     serve_workers: int | None = Field(None, ge=0, description="Worker processes `nficp serve` runs beside "
                                       "the API (0 = API only, where workers run elsewhere); unset: its argument.")
@@ -87,6 +107,10 @@ class Settings(BaseSettings):
     @property
     def api_key_list(self) -> list[str]:
         return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+    @property
+    def scan_limits(self) -> ScanLimits:
+        return ScanLimits(self.max_upload_bytes, self.max_points, self.min_points)
 
     @property
     def cors_origin_list(self) -> list[str]:

@@ -33,6 +33,7 @@ from model.errors import ScanError
 from model.fitting import BodyParams, fit_to_points, refine_chamfer, refine_detail
 from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, start_points, vertex_descent,
                          vote_template_points)
+from model.options import DEFAULTS, ENGINE_OPTIONS, ScanLimits, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, load_scan, normalize, save_ply
 from model.synthetic import yaw_matrix
@@ -40,7 +41,6 @@ from model.template import vertex_segments
 from model.runtime import apply_thread_cap, resolve_device
 
 Progress = Callable[[str, float], None]
-REFINEMENTS = ("none", "chamfer", "detail")
 TEMPLATE_POINTS = ("vote", "descent")
 HAND_JOINTS = (20, 21, 22, 23)  # SMPL wrists and hands
 KINDS = {"full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
@@ -85,11 +85,12 @@ def load_engine(checkpoint: str | None = None, device: str = "auto", body_model:
 
 @dataclass
 class RegistrationOptions:
-    refinement: str = "chamfer"  # none | chamfer | detail
-    up: str = "+y"
-    units: str = "m"
-    kind: str = "full"  # full | partial | cluttered: picks the Chamfer direction
-    nficp_steps: int = 20
+    # the public options: their schema and defaults are model.options (shared with the API and the CLI)
+    refinement: str = DEFAULTS["refinement"]  # none | chamfer | detail
+    up: str = DEFAULTS["up"]
+    units: str = DEFAULTS["units"]
+    kind: str = DEFAULTS["kind"]  # full | partial | cluttered: picks the Chamfer direction
+    nficp_steps: int = DEFAULTS["nficp_steps"]
     nficp_lr: float = 1e-4
     template_points: str = "vote"  # vote | descent: how the 690 points come out of the field
     descent_steps: int = 30
@@ -107,22 +108,21 @@ class RegistrationOptions:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
-        d = {k: v for k, v in (d or {}).items() if v is not None and k != "device"}
+        # the job options by the one schema (model.options), then the internal tuning fields
+        public, d = split_options(d)
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ScanError("bad_option", f"unknown option(s): {', '.join(sorted(unknown))}", 422)
-        opts = cls(**d)
-        if opts.refinement not in REFINEMENTS:
-            raise ScanError("bad_option", f"refinement must be one of {REFINEMENTS}, not {opts.refinement!r}")
-        if opts.kind not in KINDS:
-            raise ScanError("bad_option", f"kind must be one of {tuple(KINDS)}, not {opts.kind!r}")
-        if not (isinstance(opts.nficp_steps, int) and 0 <= opts.nficp_steps <= 200):
-            raise ScanError("bad_option", "nficp_steps must be an integer in [0, 200]")
+        opts = cls(**public, **d)
         if opts.template_points not in TEMPLATE_POINTS:
             raise ScanError("bad_option", f"template_points must be one of {TEMPLATE_POINTS}")
         if not (isinstance(opts.screen_yaws, int) and 1 <= opts.screen_yaws <= 16):
             raise ScanError("bad_option", "screen_yaws must be an integer in [1, 16]")
         return opts
+
+    def ran(self, engine: "Engine") -> dict:
+        """The job options this run used, defaults filled in, and the device it ran on (for result.json)."""
+        return {**{k: getattr(self, k) for k in ENGINE_OPTIONS}, "device": engine.device.type}
 
 
 @dataclass
@@ -497,14 +497,15 @@ def _save_npz(path: str, **arrays: np.ndarray) -> None:
         np.savez(fh, **arrays)
 
 
-def result_document(engine: Engine, reg: Registration, scan_path: Path, scan: Scan, options: dict | None) -> dict:
+def result_document(engine: Engine, reg: Registration, scan_path: Path, scan: Scan,
+                    options: RegistrationOptions) -> dict:
     return {
         "body_model": {"name": engine.body_model.name, "source": engine.body_model.source,
                        "num_vertices": engine.body_model.num_vertices},
         "checkpoint_id": engine.checkpoint_id,
         "input": {"file": scan_path.name, "file_type": scan.file_type, "num_points": int(len(scan.points)),
                   "num_faces": int(0 if scan.faces is None else len(scan.faces))},
-        "options": options or {},
+        "options": options.ran(engine),
         "parameters": reg.params.to_dict(),
         "frame": {"description": "parameters are in the metric frame: input rotated so that 'up' is +Y, in "
                                  "metres; vertices_input = (vertices_metric / unit_scale) @ rotation",
@@ -515,15 +516,19 @@ def result_document(engine: Engine, reg: Registration, scan_path: Path, scan: Sc
 
 
 def register_file(engine: Engine, scan_path: Path, out_dir: Path, options: dict | None = None,
-                  progress: Progress | None = None) -> dict:
-    """Load, register and write ``result.json``, ``registered.ply``, ``correspondences.npz`` into out_dir."""
+                  progress: Progress | None = None, limits: ScanLimits | None = None) -> dict:
+    """Load, register and write ``result.json``, ``registered.ply``, ``correspondences.npz`` into out_dir.
+
+    The scan is loaded with ``limits`` (default: the service's caps from the environment, the same
+    ``NFICP_MAX_*`` settings the API checked the upload with)."""
+    opts = RegistrationOptions.from_dict(options)
     progress = progress or (lambda stage, frac: None)
     scan_path, out_dir = Path(scan_path), Path(out_dir)
     t0 = time.perf_counter()
     progress("load", 0.0)
-    scan = load_scan(scan_path)
+    scan = load_scan(scan_path, **(limits or ScanLimits.from_env()).caps())
     t_load = round(time.perf_counter() - t0, 3)
-    reg = register_scan(engine, scan, options, progress)
+    reg = register_scan(engine, scan, opts, progress)
     reg.timings_s = {"load": t_load, **reg.timings_s}
     progress("write", 0.95)
     t1 = time.perf_counter()
@@ -534,27 +539,30 @@ def register_file(engine: Engine, scan_path: Path, out_dir: Path, options: dict 
         template_to_scan=reg.correspondences.template_to_scan))
     reg.timings_s["write"] = round(time.perf_counter() - t1, 3)
     reg.timings_s["total"] = round(time.perf_counter() - t0, 3)
-    doc = result_document(engine, reg, scan_path, scan, options)
+    doc = result_document(engine, reg, scan_path, scan, opts)
     _atomic_write(out_dir / "result.json", lambda p: Path(p).write_text(json.dumps(doc, indent=2)))
     progress("done", 1.0)
     return doc
 
 
 def correspond_files(engine: Engine, a_path: Path, b_path: Path, out_dir: Path, options: dict | None = None,
-                     progress: Progress | None = None) -> dict:
+                     progress: Progress | None = None, limits: ScanLimits | None = None) -> dict:
     """Register both scans and write ``matches.npz`` (``a_to_b``, ``b_to_a``, int32, -1 = none)."""
     progress = progress or (lambda stage, frac: None)
+    opts = RegistrationOptions.from_dict(options)
+    caps = (limits or ScanLimits.from_env()).caps()
+    scans = [load_scan(Path(path), **caps) for path in (a_path, b_path)]
     t0 = time.perf_counter()
     regs = []
-    for i, path in enumerate((a_path, b_path)):
+    for i, scan in enumerate(scans):
         progress(f"register_{'ab'[i]}", 0.5 * i)
-        regs.append(register_scan(engine, load_scan(Path(path)), options))
+        regs.append(register_scan(engine, scan, opts))
     a_to_b, b_to_a = scan_to_scan(regs[0].correspondences, regs[1].correspondences)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(out_dir / "matches.npz", lambda p: _save_npz(p, a_to_b=a_to_b, b_to_a=b_to_a))
     doc = {"checkpoint_id": engine.checkpoint_id, "a": Path(a_path).name, "b": Path(b_path).name,
-           "num_a": int(len(a_to_b)), "num_b": int(len(b_to_a)),
+           "num_a": int(len(a_to_b)), "num_b": int(len(b_to_a)), "options": opts.ran(engine),
            "timings_s": {"a": regs[0].timings_s, "b": regs[1].timings_s,
                          "total": round(time.perf_counter() - t0, 3)}}
     _atomic_write(out_dir / "result.json", lambda p: Path(p).write_text(json.dumps(doc, indent=2)))

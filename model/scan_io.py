@@ -1,7 +1,8 @@
 """Scan loading, validation and normalisation (numpy + trimesh + stdlib; never torch).
 
 The web API imports this module to validate uploads at submit time, so it must stay light: it imports
-nothing from ``model/`` except :mod:`model.errors`, and nothing that pulls in torch.
+nothing from ``model/`` except :mod:`model.errors` and :mod:`model.options` (the caps), and nothing that
+pulls in torch.
 
 Safety rules every loader here follows:
 
@@ -33,6 +34,7 @@ from trimesh.exchange import stl as _tm_stl
 from trimesh.resolvers import Resolver
 
 from model.errors import ScanError
+from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical_up
 
 __all__ = [
     "SUPPORTED_TYPES",
@@ -59,9 +61,10 @@ __all__ = [
 #: File types we accept (lower-case extension without the dot). ``txt`` is read as XYZ text.
 SUPPORTED_TYPES: tuple[str, ...] = ("ply", "obj", "stl", "off", "xyz", "pts", "txt", "npy", "npz")
 
-DEFAULT_MAX_BYTES = 200 * 2**20
-DEFAULT_MAX_POINTS = 2_000_000
-DEFAULT_MIN_POINTS = 100
+# The caps are model.options' (one definition for the loader, the API and the CLI), in bytes.
+DEFAULT_MAX_BYTES = MAX_UPLOAD_BYTES
+DEFAULT_MAX_POINTS = MAX_POINTS
+DEFAULT_MIN_POINTS = MIN_POINTS
 
 #: A triangle mesh has about two faces per vertex; four leaves room for odd meshes while still
 #: refusing a header that claims an absurd face count.
@@ -997,9 +1000,7 @@ UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 def _canonical_up(s: Any) -> str:
     if not isinstance(s, str):
         raise ScanError("bad_option", f"up axis must be a string such as '+y', got {s!r}", 422)
-    key = s.strip().lower()
-    if len(key) == 1:
-        key = "+" + key  # "y" means "+y"
+    key = canonical_up(s)  # "y" means "+y"
     if key not in UP_AXES:
         raise ScanError("bad_option", f"unknown up axis {s!r}; use one of {', '.join(UP_AXES)}", 422)
     return key

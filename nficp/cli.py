@@ -11,13 +11,21 @@ import json
 import sys
 from pathlib import Path
 
+# torch-free: the job options' choices, defaults and checks, the same the API and the engine apply
+from model.options import (DEFAULTS, DEVICES, KINDS, NFICP_STEPS_MAX, REFINEMENTS, UNITS, UP_AXES, canonical,
+                           canonical_up, parse_options)
+
+
+def _job_options(args, *names: str) -> dict:
+    """The job options given on the command line, checked by ``model.options`` (bad_option otherwise)."""
+    return parse_options({n: getattr(args, n) for n in names}).sent()
+
 
 def _register(args) -> int:
     from model.pipeline import load_engine, register_file
 
+    options = _job_options(args, "refinement", "up", "units", "kind", "nficp_steps")
     engine = load_engine(args.checkpoint, device=args.device, body_model=args.body_model)
-    options = {"refinement": args.refinement, "up": args.up, "units": args.units, "kind": args.kind,
-               "nficp_steps": args.nficp_steps}
     result = register_file(engine, Path(args.scan), Path(args.out), options,
                            progress=(lambda stage, frac: print(f"[{stage}] {frac:.0%}", file=sys.stderr))
                            if args.verbose else None)
@@ -29,8 +37,8 @@ def _register(args) -> int:
 def _correspond(args) -> int:
     from model.pipeline import correspond_files, load_engine
 
+    options = _job_options(args, "refinement", "up", "units", "kind")
     engine = load_engine(args.checkpoint, device=args.device, body_model=args.body_model)
-    options = {"refinement": args.refinement, "up": args.up, "units": args.units, "kind": args.kind}
     result = correspond_files(engine, Path(args.a), Path(args.b), Path(args.out), options)
     print(json.dumps({"out": str(args.out), "timings_s": result["timings_s"]}, indent=2))
     return 0
@@ -80,14 +88,18 @@ def _worker(args) -> int:
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    # Unset options are left to the engine, which fills in model.options.DEFAULTS (shown here).
+    p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
     p.add_argument("--checkpoint", default=None, help="checkpoint file (default: the shipped one)")
     p.add_argument("--body-model", default=None, help="SMPL-format .pkl/.npz (default: the shipped Anny-built model)")
-    p.add_argument("--up", default="+y", help="the scan's up axis: +y, -y, +z, -z, +x, -x")
-    p.add_argument("--units", default="m", choices=["m", "cm", "mm"])
-    p.add_argument("--kind", default="full", choices=["full", "partial", "cluttered"],
-                   help="full: bidirectional Chamfer; partial: scan-to-model only; cluttered: model-to-scan only")
-    p.add_argument("--refinement", default="chamfer", choices=["none", "chamfer", "detail"])
+    p.add_argument("--up", default=None, type=canonical_up, choices=UP_AXES,
+                   help=f"the scan's up axis (default {DEFAULTS['up']}; a bare axis such as z means +z)")
+    p.add_argument("--units", default=None, type=canonical, choices=UNITS, help=f"default {DEFAULTS['units']}")
+    p.add_argument("--kind", default=None, type=canonical, choices=KINDS,
+                   help=f"full: bidirectional Chamfer; partial: scan-to-model only; cluttered: model-to-scan only "
+                        f"(default {DEFAULTS['kind']})")
+    p.add_argument("--refinement", default=None, type=canonical, choices=REFINEMENTS,
+                   help=f"default {DEFAULTS['refinement']}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("register", help="register a body model to one scan")
     p.add_argument("scan")
     p.add_argument("--out", required=True)
-    p.add_argument("--nficp-steps", type=int, default=None, help="NF-ICP test-time steps (default: checkpoint's)")
+    p.add_argument("--nficp-steps", type=int, default=None,
+                   help=f"NF-ICP test-time steps, 0..{NFICP_STEPS_MAX} (default {DEFAULTS['nficp_steps']})")
     p.add_argument("-v", "--verbose", action="store_true")
     _engine_args(p)
     p.set_defaults(func=_register)
@@ -116,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
     p.add_argument("--export", default=None, help="where to write the shippable checkpoint")
     p.add_argument("--init", default=None,
                    help="start a new run from this checkpoint's weights (fresh optimiser), e.g. the shipped "
@@ -128,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scans", type=int, default=20)
     p.add_argument("--kinds", default="clean,noisy,partial,cluttered")
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_evaluate)
 

@@ -13,7 +13,8 @@ log = logging.getLogger("nficp.api")
 
 _HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
                405: "method_not_allowed", 409: "conflict", 410: "gone", 413: "too_large",
-               415: "unsupported_type", 422: "invalid", 429: "rate_limited", 503: "unavailable"}
+               415: "unsupported_type", 422: "invalid", 429: "rate_limited", 503: "unavailable",
+               507: "insufficient_storage"}
 
 
 class APIError(Exception):

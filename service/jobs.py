@@ -55,13 +55,54 @@ def get_job(state: ServiceState, job_id: str, principal: str | None = None) -> J
     return job
 
 
+def queue_for(settings, options: dict) -> str:
+    """The Celery queue a job goes to: the GPU workers' for ``device: cuda`` (when configured), else the
+    default one. Submissions asking for a GPU no one serves are refused first (:func:`check_device`)."""
+    if options.get("device") == "cuda" and settings.gpu_queue:
+        return settings.gpu_queue
+    return settings.queue
+
+
+def check_device(settings, options: JobOptions) -> None:
+    if options.device == "cuda" and not settings.gpu_queue:
+        raise APIError(422, "device_unavailable", "device 'cuda' asked for, but this service has no GPU queue "
+                       "(NFICP_GPU_QUEUE is unset); use device 'auto' or 'cpu'")
+
+
+def _unfinished_key(state: ServiceState, principal: str) -> str:
+    return state.store.k("unfinished", principal)
+
+
+def check_quota(state: ServiceState, principal: str, n_new: int) -> None:
+    """429 ``too_many_queued`` when ``principal`` would have more than ``max_queued_per_key`` unfinished
+    jobs. One ZCARD per submit; the set is pruned of finished (or deleted) jobs only when it looks full."""
+    cap = state.settings.max_queued_per_key
+    if cap <= 0:
+        return
+    key = _unfinished_key(state, principal)
+    if state.redis.zcard(key) + n_new <= cap:
+        return
+    ids = state.redis.zrange(key, 0, -1)
+    pipe = state.redis.pipeline(transaction=False)
+    for job_id in ids:
+        pipe.hget(state.store.k("job", job_id), "status")
+    done = [j for j, st in zip(ids, pipe.execute()) if st is None or st in TERMINAL]
+    if done:
+        state.redis.zrem(key, *done)
+    if len(ids) - len(done) + n_new > cap:
+        raise APIError(429, "too_many_queued", f"this API key has {len(ids) - len(done)} unfinished jobs; "
+                       f"the limit is {cap}: wait for some to finish", headers={"Retry-After": "30"})
+
+
 def _enqueue(state: ServiceState, jobs: list[Job], upload_bytes: int = 0) -> None:
     for job in jobs:
         task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
         # Task id = job id, so the broker's message and our record name the same thing.
-        state.producer.send_task(task, args=[job.id], task_id=job.id, queue=state.settings.queue)
+        state.producer.send_task(task, args=[job.id], task_id=job.id, queue=queue_for(state.settings, job.options))
     pipe = state.redis.pipeline(transaction=False)  # one round trip for the bookkeeping after the send
     state.store.outbox_done(*(job.id for job in jobs), pipe=pipe)
+    for job in jobs:
+        pipe.zadd(_unfinished_key(state, job.principal), {job.id: job.created_at})
     if upload_bytes:
         state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
     pipe.execute()
@@ -106,6 +147,24 @@ def expire_finished(state: ServiceState, now: float | None = None) -> list[str]:
     return expired
 
 
+def sweep_partial_uploads(state: ServiceState, now: float | None = None) -> list[str]:
+    """Delete uploads left half-written in ``incoming/`` by an API process that died mid-request: those
+    untouched for ``stale_upload_seconds`` (an upload in flight is written to every few milliseconds)."""
+    incoming = state.artifacts.root / "incoming"
+    cutoff = (time.time() if now is None else now) - state.settings.stale_upload_seconds
+    removed = []
+    for f in incoming.glob("*.part") if incoming.is_dir() else ():
+        try:
+            if f.stat().st_mtime < cutoff:
+                f.unlink()
+                removed.append(f.name)
+        except FileNotFoundError:  # finished or swept by another API process meanwhile
+            pass
+    if removed:
+        log.warning("removed %d partial uploads left by a crash", len(removed))
+    return removed
+
+
 def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:
     points = []
     for f in files:
@@ -120,8 +179,10 @@ def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:
 
 def accept_register_uploads(state: ServiceState, files: list[UploadedFile], options: JobOptions, principal: str,
                             batch_id: str | None = None, job_ids: list[str] | None = None) -> list[Job]:
-    """Validate uploaded scans, then store, record and enqueue them: all the blocking work of a submit in
-    one call, so a request crosses to the threadpool once."""
+    """Check the caller's quota and the device, validate the uploaded scans, then store, record and enqueue
+    them: all the blocking work of a submit in one call, so a request leaves the event loop once."""
+    check_device(state.settings, options)
+    check_quota(state, principal, len(files))
     points = validate_files(state, files)
     return create_register_jobs(state, files, points, options, principal, batch_id, job_ids)
 
@@ -140,7 +201,7 @@ def create_register_jobs(state: ServiceState, files: list[UploadedFile], points:
             move_into(f.tmp_path, state.artifacts.scan_path(job_id, f.file_type, create=True))
             inputs = [{"slot": "scan", "file_type": f.file_type, "bytes": f.size, "points": n,
                        "filename": f.filename}]
-            specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.engine_options(),
+            specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.sent(),
                               inputs=inputs, batch_id=batch_id, principal=principal))
         jobs = state.store.create_many(specs)
         if batch_id:
@@ -165,9 +226,20 @@ def _undo(state: ServiceState, job_ids: list[str]) -> None:
             log.warning("could not remove the record of a failed submission", extra={"job_id": job_id})
 
 
+def accept_correspondence(state: ServiceState, sides: dict[str, UploadedFile | str], options: JobOptions,
+                          principal: str, job_id: str | None = None) -> Job:
+    """Validate the uploaded sides of a correspondence, then create it (one hop off the event loop)."""
+    check_device(state.settings, options)
+    files = [side for side in sides.values() if not isinstance(side, str)]
+    points = dict(zip((f.field for f in files), validate_files(state, files)))
+    return create_correspondence(state, sides, points, options, principal, job_id)
+
+
 def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | str], points: dict[str, int],
                           options: JobOptions, principal: str, job_id: str | None = None) -> Job:
     """``sides`` maps scan_a/scan_b to an upload or a finished registration job's id."""
+    check_device(state.settings, options)
+    check_quota(state, principal, 1)
     job_id = job_id or new_id()
     inputs, sources = [], {}
     for slot in ("scan_a", "scan_b"):
@@ -195,7 +267,7 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
                        "points": inp.get("points"), "filename": inp.get("filename"),
                        "source_job": sides[slot] if isinstance(sides[slot], str) else None})
     try:
-        job = state.store.create(job_id, KIND_CORRESPONDENCE, options=options.engine_options(), inputs=inputs,
+        job = state.store.create(job_id, KIND_CORRESPONDENCE, options=options.sent(), inputs=inputs,
                                  principal=principal)
         _enqueue(state, [job], upload_bytes=sum(s.size for s in sides.values() if not isinstance(s, str)))
     except BaseException:

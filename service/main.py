@@ -99,14 +99,14 @@ class AccessLog:
 
 
 async def _housekeeping(state: ServiceState, every_s: float = 30.0) -> None:
-    """Jobs recorded by an API process that died before sending their message get it sent here, and
-    jobs past their retention are deleted (records and files)."""
+    """Jobs recorded by an API process that died before sending their message get it sent here, jobs
+    past their retention are deleted (records and files), and so are uploads a crash left half-written."""
     from starlette.concurrency import run_in_threadpool
 
-    from .jobs import expire_finished, sweep_outbox
+    from .jobs import expire_finished, sweep_outbox, sweep_partial_uploads
 
     while True:
-        for chore in (sweep_outbox, expire_finished):
+        for chore in (sweep_outbox, expire_finished, sweep_partial_uploads):
             try:
                 await run_in_threadpool(chore, state)
             except Exception:  # the broker may be down; try again next round

@@ -1,4 +1,5 @@
-"""Request and response models of the HTTP API (v1). No logic here."""
+"""Request and response models of the HTTP API (v1). No logic here; the job options schema is
+``model.options.JobOptions``, the one the engine and the CLI use."""
 
 from __future__ import annotations
 
@@ -6,27 +7,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from model.options import JobOptions  # noqa: F401  (the one options schema: engine, CLI and API)
+
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobKind = Literal["register", "correspondence"]
-NFICP_STEPS_MAX = 200
-
-
-class JobOptions(BaseModel):
-    """Options of a job; sent as the JSON form field ``options``. Unset fields take the engine's defaults."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    refinement: Literal["none", "chamfer", "detail"] | None = Field(
-        None, description="none: body-model fit only; chamfer: Chamfer refinement; detail: +D displacements.")
-    up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = Field(None, description="Scan up axis (+y).")
-    units: Literal["m", "cm", "mm"] | None = Field(None, description="Units of the scan's coordinates.")
-    kind: Literal["full", "partial", "cluttered"] | None = Field(
-        None, description="full scan, single-view partial scan, or scan with clutter/outliers.")
-    device: Literal["auto", "cpu", "cuda"] | None = Field(None, description="Device hint for the worker.")
-    nficp_steps: int | None = Field(None, ge=0, le=NFICP_STEPS_MAX, description="NF-ICP steps per scan.")
-
-    def engine_options(self) -> dict:
-        return self.model_dump(exclude_none=True)
 
 
 class ErrorInfo(BaseModel):

@@ -12,9 +12,11 @@ float64), in the threadpool so the event loop keeps reading other uploads meanwh
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from jobstore.storage import SCAN_TYPES
 from .errors import APIError
 
 MAX_TEXT_FIELD_BYTES = 64 * 1024
+MAX_JSON_BODY_BYTES = 64 * 1024
 
 
 @dataclass
@@ -42,10 +45,72 @@ class ParsedForm:
     files: list[UploadedFile] = field(default_factory=list)
     fields: dict[str, str] = field(default_factory=dict)
     received: int = 0
+    fingerprint: str | None = None  # sha256 of the request's path, fields and file bytes (idempotency)
 
     def discard(self) -> None:
         for f in self.files:
             f.tmp_path.unlink(missing_ok=True)
+
+
+@dataclass
+class ParsedJSON:
+    """A JSON request body, read within its limit and parsed safely."""
+
+    data: object
+    fingerprint: str
+
+    def discard(self) -> None:
+        pass
+
+
+def _check_declared_length(request: Request, limit: int) -> int | None:
+    """The request's Content-Length when it is given; 413 at once when it is over ``limit``. A missing or
+    lying Content-Length is caught by counting the bytes actually received."""
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit():
+        if int(declared) > limit:
+            raise APIError(413, "too_large", f"the request is {declared} bytes; the limit is {limit}")
+        return int(declared)
+    return None
+
+
+def loads_json(raw: bytes, what: str, status: int = 400, code: str = "bad_json"):
+    """Strict UTF-8 and JSON, with every way that can fail (bad bytes, syntax, nesting deep enough to
+    exhaust the parser's recursion, an integer too long to convert) answered as ``status``/``code``."""
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise APIError(status, code, f"{what} is not valid UTF-8 (byte {e.start})") from None
+    except RecursionError:
+        raise APIError(status, code, f"{what} is nested too deeply") from None
+    except json.JSONDecodeError as e:
+        raise APIError(status, code, f"{what} is not JSON: {e.msg} (at character {e.pos})") from None
+    except ValueError as e:  # e.g. an integer literal past Python's digit limit
+        raise APIError(status, code, f"{what} is not acceptable JSON: {str(e)[:200]}") from None
+
+
+async def read_json_body(request: Request, limit: int = MAX_JSON_BODY_BYTES) -> ParsedJSON:
+    """The body, streamed and counted: 413 as soon as it passes ``limit`` (whatever Content-Length said),
+    then parsed by :func:`loads_json` (400 ``bad_json`` for anything malformed)."""
+    _check_declared_length(request, limit)
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > limit:
+            raise APIError(413, "too_large", f"the JSON body exceeds the limit of {limit} bytes")
+    raw = bytes(buf)
+    fp = hashlib.sha256(request.url.path.encode() + b"\0" + raw).hexdigest()
+    return ParsedJSON(loads_json(raw, "the request body") if raw.strip() else None, fp)
+
+
+def check_free_disk(where: Path, need: int, keep_free: int) -> None:
+    """507 when storing ``need`` more bytes would leave less than ``keep_free`` free under ``where``."""
+    if keep_free <= 0:
+        return
+    free = shutil.disk_usage(where).free
+    if free - need < keep_free:
+        raise APIError(507, "insufficient_storage", "the service is short of disk space; retry later",
+                       headers={"Retry-After": "60"})
 
 
 def file_type_from_name(filename: str) -> str:
@@ -71,17 +136,20 @@ def display_name(filename: str | None) -> str | None:
 
 
 async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[str], text_fields: set[str],
-                          max_files: int, max_file_bytes: int, max_total_bytes: int) -> ParsedForm:
+                          max_files: int, max_file_bytes: int, max_total_bytes: int, keep_free_bytes: int = 0,
+                          fingerprint: bool = False) -> ParsedForm:
+    """Stream a multipart body to disk. ``keep_free_bytes``: refuse (507) an upload that would leave less
+    disk free than that; ``fingerprint``: hash the path, fields and file bytes into ``form.fingerprint``."""
     ctype, params = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or not params.get(b"boundary"):
         raise APIError(415, "unsupported_media_type", "send the scan as multipart/form-data")
-    declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > max_total_bytes:
-        # Refuse at once; the byte counting below is what enforces the cap for chunked bodies.
-        raise APIError(413, "too_large", f"the request is {declared} bytes; the limit is {max_total_bytes}")
+    declared = _check_declared_length(request, max_total_bytes)
 
     incoming.mkdir(parents=True, exist_ok=True)
+    check_free_disk(incoming, declared if declared is not None else max_file_bytes, keep_free_bytes)
     form = ParsedForm()
+    texts: dict[str, bytearray] = {}
+    digest = hashlib.sha256(request.url.path.encode()) if fingerprint else None
     state: dict = {"headers": {}, "hname": b"", "hvalue": b"", "cur": None, "fh": None, "text": None}
 
     def on_part_begin():
@@ -102,6 +170,8 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
         _, disp = parse_options_header(state["headers"].get("content-disposition", b""))
         name = disp.get(b"name", b"").decode("utf-8", "replace")
         filename = disp.get(b"filename")
+        if digest is not None:
+            digest.update(b"\0part\0" + name.encode() + (b"\0file" if filename is not None else b"\0text"))
         if name in file_fields:
             if filename is None:
                 raise APIError(400, "bad_request", f"field {name!r} must be a file")
@@ -116,7 +186,7 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
             state["fh"] = open(up.tmp_path, "wb", buffering=0)  # raw: each chunk goes to the kernel as is
         elif name in text_fields and filename is None:
             state["text"] = name
-            form.fields[name] = ""
+            texts[name] = bytearray()
         else:
             raise APIError(400, "bad_request", f"unexpected form field {name!r}")
 
@@ -127,12 +197,17 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
             up.size += n
             if up.size > max_file_bytes:
                 raise APIError(413, "too_large", f"{up.field} exceeds the limit of {max_file_bytes} bytes")
-            _write_all(state["fh"], memoryview(data)[start:end])  # no copy of the chunk in Python
+            chunk = memoryview(data)[start:end]
+            _write_all(state["fh"], chunk)  # no copy of the chunk in Python
+            if digest is not None:
+                digest.update(chunk)
         elif state["text"] is not None:
-            v = form.fields[state["text"]]
+            v = texts[state["text"]]
             if len(v) + n > MAX_TEXT_FIELD_BYTES:
                 raise APIError(413, "too_large", f"field {state['text']!r} is too long")
-            form.fields[state["text"]] = v + data[start:end].decode("utf-8", "replace")
+            v += memoryview(data)[start:end]
+            if digest is not None:
+                digest.update(memoryview(data)[start:end])
 
     def on_part_end():
         if state["fh"] is not None:
@@ -158,8 +233,16 @@ async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[
     except Exception as e:  # malformed multipart of any kind is the client's fault
         _close(state)
         form.discard()
-        raise APIError(400, "bad_request", f"malformed multipart body: {e}") from None
+        raise APIError(400, "bad_request", f"malformed multipart body: {str(e)[:300]}") from None
     _close(state)
+    for name, raw in texts.items():
+        try:
+            form.fields[name] = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            form.discard()
+            raise APIError(400, "bad_request", f"field {name!r} is not valid UTF-8 (byte {e.start})") from None
+    if digest is not None:
+        form.fingerprint = digest.hexdigest()
     return form
 
 
@@ -180,34 +263,20 @@ def _close(state: dict) -> None:
 
 def parse_options(raw: str | None):
     """The ``options`` form field: a JSON object checked by the one options schema (422 otherwise)."""
-    from .schemas import JobOptions
-
     if raw is None or not raw.strip():
-        return JobOptions()
-    try:
-        data = json.loads(raw)
-    except json.JSONDecodeError as e:
-        raise APIError(422, "bad_option", f"options is not JSON: {e}") from None
-    return options_from_obj(data)
+        return options_from_obj(None)
+    return options_from_obj(loads_json(raw.encode("utf-8"), "options", 422, "bad_option"))
 
 
 def options_from_obj(data):
-    from pydantic import ValidationError
+    """Options as parsed JSON -> ``JobOptions`` by ``model.options`` (the engine's own rules), 422 otherwise."""
+    from model.errors import ScanError
+    from model.options import parse_options as parse
 
-    from .schemas import JobOptions
-
-    if data is None:
-        return JobOptions()
-    if not isinstance(data, dict):
-        raise APIError(422, "bad_option", "options must be a JSON object")
     try:
-        return JobOptions.model_validate(data)
-    except ValidationError as e:
-        msgs = []
-        for err in e.errors()[:5]:
-            loc = ".".join(str(x) for x in err.get("loc", ()))
-            msgs.append(f"{loc}: {err.get('msg')}")
-        raise APIError(422, "bad_option", "; ".join(msgs)) from None
+        return parse(data)
+    except ScanError as e:
+        raise APIError(e.status, e.code, e.message) from None
 
 
 def validate_scan(path: Path, file_type: str, settings) -> int:
@@ -218,8 +287,7 @@ def validate_scan(path: Path, file_type: str, settings) -> int:
     from model.scan_io import check_scan_file
 
     try:
-        info = check_scan_file(path, file_type, max_bytes=settings.max_upload_bytes,
-                               max_points=settings.max_points, min_points=settings.min_points)
+        info = check_scan_file(path, file_type, **settings.scan_limits.caps())
     except ScanError as e:
         raise APIError(int(getattr(e, "status", 422) or 422), e.code, e.message) from None
     return info.num_points

@@ -10,7 +10,7 @@ from ..errors import APIError
 from ..jobs import accept_register_uploads, batch_view
 from ..schemas import BatchView
 from ..uploads import parse_options
-from ._upload import accepted, caller, multipart_form, svc, with_idempotency
+from ._upload import accepted, caller, multipart_form, off_loop, svc, with_idempotency
 from .jobs import ERRORS
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"], dependencies=[Depends(require_principal)])
@@ -41,20 +41,16 @@ async def submit_batch(request: Request, principal: str = Depends(require_princi
         except APIError:
             return None
 
-    async def work():
-        form = await multipart_form(state, request, file_fields={"scan"}, text_fields={"options"},
-                                    max_files=state.settings.max_batch_files)
-        try:
-            if not form.files:
-                raise APIError(400, "bad_request", "at least one multipart field 'scan' (a file) is required")
-            options = parse_options(form.fields.get("options"))
-            await run_in_threadpool(accept_register_uploads, state, form.files, options, principal, batch_id)
-        except BaseException:
-            form.discard()
-            raise
+    async def work(form):
+        if not form.files:
+            raise APIError(400, "bad_request", "at least one multipart field 'scan' (a file) is required")
+        options = parse_options(form.fields.get("options"))
+        await off_loop(state, accept_register_uploads, state, form.files, options, principal, batch_id)
         return accepted(await run_in_threadpool(batch_view, state, batch_id, principal))
 
-    return await with_idempotency(state, request, principal, batch_id, replay, work)
+    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options"},
+                          max_files=state.settings.max_batch_files)
+    return await with_idempotency(state, request, principal, batch_id, replay, read, work)
 
 
 @router.get("/{batch_id}", response_model=BatchView, responses=ERRORS, summary="A batch and its jobs")

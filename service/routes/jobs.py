@@ -2,8 +2,6 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse
-from starlette.concurrency import run_in_threadpool
-
 from jobstore import new_id
 
 from ..auth import require_principal
@@ -11,11 +9,11 @@ from ..errors import APIError
 from ..jobs import accept_register_uploads, artifact_file, cancel, get_job, view
 from ..schemas import ErrorResponse, JobView
 from ..uploads import parse_options
-from ._upload import accepted, caller, multipart_form, replay_job, svc, with_idempotency
+from ._upload import accepted, caller, multipart_form, off_loop, replay_job, svc, with_idempotency
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_principal)])
 
-ERRORS = {k: {"model": ErrorResponse} for k in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
+ERRORS = {k: {"model": ErrorResponse} for k in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503, 507)}
 
 UPLOAD_BODY = {
     "requestBody": {
@@ -37,20 +35,15 @@ async def submit_job(request: Request, principal: str = Depends(require_principa
     state = svc(request)
     job_id = new_id()
 
-    async def work():
-        form = await multipart_form(state, request, file_fields={"scan"}, text_fields={"options"}, max_files=1)
-        try:
-            if not form.files:
-                raise APIError(400, "bad_request", "the multipart field 'scan' (a file) is required")
-            options = parse_options(form.fields.get("options"))
-            jobs = await run_in_threadpool(accept_register_uploads, state, form.files, options, principal,
-                                           None, [job_id])
-        except BaseException:
-            form.discard()
-            raise
+    async def work(form):
+        if not form.files:
+            raise APIError(400, "bad_request", "the multipart field 'scan' (a file) is required")
+        options = parse_options(form.fields.get("options"))
+        jobs = await off_loop(state, accept_register_uploads, state, form.files, options, principal, None, [job_id])
         return accepted(view(jobs[0]))
 
-    return await with_idempotency(state, request, principal, job_id, replay_job(state), work)
+    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options"}, max_files=1)
+    return await with_idempotency(state, request, principal, job_id, replay_job(state), read, work)
 
 
 @router.get("/{job_id}", response_model=JobView, responses=ERRORS, summary="Status, progress and error")

@@ -113,7 +113,7 @@ def test_bad_uploads_get_a_4xx_json_error(client, env, case):
 
 @pytest.mark.parametrize("options,fragment", [
     ({"refinement": "extreme"}, "refinement"),
-    ({"up": "y"}, "up"),
+    ({"up": "sideways"}, "up"),
     ({"units": "inch"}, "units"),
     ({"kind": "robot"}, "kind"),
     ({"device": "tpu"}, "device"),
@@ -129,6 +129,32 @@ def test_bad_options_are_422_bad_option(client, env, options, fragment):
     err = error_of(r)
     assert err["code"] == "bad_option" and fragment in err["message"]
     assert queue_depth(env.redis(), env.settings()) == 0
+
+
+def test_options_follow_the_engine_rules_one_schema(client, env):
+    # the API and the engine share model.options: a bare axis is the engine's "+axis", recorded canonical
+    r = submit(client, options={"up": "Y", "units": "CM"})
+    assert r.status_code == 202, r.text
+    assert r.json()["options"] == {"up": "+y", "units": "cm"}
+    from model.pipeline import RegistrationOptions
+
+    opts = RegistrationOptions.from_dict({"up": "Y", "units": "CM", "device": "cpu"})
+    assert (opts.up, opts.units) == ("+y", "cm")
+
+
+def test_device_cuda_is_routed_to_the_gpu_queue_or_refused(make_client, env):
+    client = make_client()
+    r = submit(client, options={"device": "cuda"})
+    assert r.status_code == 422 and error_of(r)["code"] == "device_unavailable"
+    assert "NFICP_GPU_QUEUE" in error_of(r)["message"]
+    assert queue_depth(env.redis(), env.settings()) == 0
+    gpu = env.prefix + "-gpu"
+    client = make_client(gpu_queue=gpu)
+    r = submit(client, options={"device": "cuda"})
+    assert r.status_code == 202 and r.json()["options"] == {"device": "cuda"}
+    assert queue_depth(env.redis(), env.settings(queue=gpu)) == 1 and queue_depth(env.redis(), env.settings()) == 0
+    assert submit(client, options={"device": "cpu"}).status_code == 202
+    assert queue_depth(env.redis(), env.settings()) == 1
 
 
 def test_upload_cap_counts_bytes_received(make_client, env):
