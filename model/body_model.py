@@ -6,6 +6,7 @@ factor about the origin applied before ``transl`` (the scan's frame may differ i
 
 from __future__ import annotations
 
+import _compat_pickle
 import contextlib
 import io
 import pickle
@@ -38,11 +39,37 @@ class _ChumpyStandIn:
         self.x = np.asarray(state.get("x")) if isinstance(state, dict) else None
 
 
+# The only globals an SMPL-format pickle needs (Python 2 names are mapped to Python 3 ones first): numpy
+# arrays, dtypes and scalars (``numpy.core`` before numpy 2, ``numpy._core`` since), the helpers pickle
+# itself uses to rebuild objects and bytes, scipy sparse matrices (checked by type below) and chumpy arrays
+# (read by ``_ChumpyStandIn``). Anything else (``os.system``, ``builtins.eval``...) is refused: a pickle
+# naming it could run code.
+_SAFE_GLOBALS = {("copyreg", "_reconstructor"), ("builtins", "object"), ("_codecs", "encode"),
+                 ("numpy", "ndarray"), ("numpy", "dtype")} | {
+    (core + suffix, name) for core in ("numpy.core", "numpy._core")
+    for suffix, name in ((".multiarray", "_reconstruct"), (".multiarray", "scalar"), (".numeric", "_frombuffer"))}
+
+
+class UnsafePickle(pickle.UnpicklingError):
+    """A model pickle names a global that SMPL files never hold."""
+
+
 class _SmplUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
-        if module.startswith("chumpy"):
+        if module == "chumpy" or module.startswith("chumpy."):
             return _ChumpyStandIn
-        return super().find_class(module, name)
+        py3 = _compat_pickle.NAME_MAPPING.get((module, name))
+        py3 = py3 or (_compat_pickle.IMPORT_MAPPING.get(module, module), name)
+        if py3 in _SAFE_GLOBALS:
+            return super().find_class(module, name)
+        if py3[0] == "scipy.sparse" or py3[0].startswith("scipy.sparse."):
+            import scipy.sparse as sp
+
+            found = super().find_class(module, name)
+            if isinstance(found, type) and issubclass(found, (sp.spmatrix, sp.sparray)):
+                return found
+        raise UnsafePickle(f"refusing to load {py3[0]}.{py3[1]} from a body-model pickle: SMPL files hold only "
+                           "numpy arrays, scipy sparse matrices and chumpy arrays")
 
 
 def _plain(value):
@@ -61,7 +88,13 @@ def read_smpl_arrays(path: str | Path) -> dict[str, np.ndarray]:
             arrays = {k: data[k] for k in data.files}
     else:
         with open(path, "rb") as fh:
-            arrays = {k: _plain(v) for k, v in _SmplUnpickler(fh, encoding="latin1").load().items()}
+            try:
+                loaded = _SmplUnpickler(fh, encoding="latin1").load()
+            except UnsafePickle as e:
+                raise UnsafePickle(f"{path}: {e}") from None
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path} is not an SMPL-format model: a pickle of {type(loaded).__name__}")
+        arrays = {k: _plain(v) for k, v in loaded.items()}
     missing = {"v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f"} - set(arrays)
     if missing:
         raise ValueError(f"{path} is not an SMPL-format model: missing {sorted(missing)}")

@@ -50,6 +50,22 @@ def save_checkpoint(path: str | Path, network: LVD16, template: Template, meta: 
     return meta["id"]
 
 
+def _numpy_scalar_globals() -> list:
+    """What a pickled numpy scalar needs (the optimiser's ``lr`` is a numpy float once the schedule sets it)."""
+    try:
+        from numpy._core.multiarray import scalar
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import scalar
+    return [scalar, np.dtype] + [type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_)]
+
+
+def load_training_state(path: str | Path, map_location="cpu") -> dict:
+    """A run's ``last.pt`` (weights, optimiser, RNG state) with ``weights_only=True``: tensors and plain
+    Python values, plus numpy scalars and nothing else, so a crafted file cannot run code."""
+    with torch.serialization.safe_globals(_numpy_scalar_globals()):
+        return torch.load(path, map_location=map_location, weights_only=True)
+
+
 def load_checkpoint(path: str | Path | None = None, body_model: BodyModel | None = None,
                     device: str | torch.device = "cpu") -> Checkpoint:
     """Load a checkpoint; refuse it (CheckpointMismatch) if it was trained for another body model."""

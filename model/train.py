@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from model.body_model import BodyModel, load_body_model
-from model.checkpoint import CheckpointMismatch, body_model_fingerprint, load_checkpoint, save_checkpoint
+from model.checkpoint import (CheckpointMismatch, body_model_fingerprint, load_checkpoint, load_training_state,
+                              save_checkpoint)
 from model.network import LVD16, NetworkConfig, clamp_offsets, distance_grid
 from model.nficp import start_points
 from model.runtime import apply_thread_cap, resolve_device
@@ -102,7 +103,7 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
     rng = np.random.default_rng(seed)
     step, elapsed = 0, 0.0
     if last.exists():
-        state = torch.load(last, map_location=dev, weights_only=False)
+        state = load_training_state(last, map_location=dev)
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
         rng.bit_generator.state = state["rng"]
@@ -158,7 +159,7 @@ def _save_state(path: Path, net, opt, rng, step: int, elapsed: float, cfg: Netwo
 
 def export_checkpoint(run_dir: str | Path, path: str | Path, body_model: BodyModel | None = None) -> str:
     """Write the shippable checkpoint from a run's ``last.pt`` (e.g. while the run is still going)."""
-    state = torch.load(Path(run_dir) / "last.pt", map_location="cpu", weights_only=False)
+    state = load_training_state(Path(run_dir) / "last.pt")
     body_model = body_model or load_body_model()
     template = build_template(body_model.v_template.numpy(), body_model.faces)
     net = LVD16(NetworkConfig.from_dict(state["config"]), template.segments)

@@ -8,7 +8,7 @@ import scipy.sparse as sp
 import torch
 
 from model.anny_smpl import SMPL_PARENTS, anny_bone_to_smpl_joint
-from model.body_model import DEFAULT_BODY_MODEL, load_body_model, read_smpl_arrays
+from model.body_model import DEFAULT_BODY_MODEL, UnsafePickle, load_body_model, read_smpl_arrays
 from model.checkpoint import CheckpointMismatch, load_checkpoint
 
 
@@ -62,7 +62,7 @@ def test_every_anny_bone_maps_to_a_joint_and_weights_are_convex():
     assert list(arrays["kintree_table"][0][1:]) == list(SMPL_PARENTS[1:])
 
 
-def _write_fake_smpl_pkl(path, arrays):
+def _write_fake_smpl_pkl(path, arrays, protocol=2):
     """An SMPL-format pickle as the original files are: chumpy arrays and a scipy-sparse J_regressor."""
     ch = types.ModuleType("chumpy.ch")
 
@@ -85,7 +85,7 @@ def _write_fake_smpl_pkl(path, arrays):
             "f": arrays["f"].astype(np.uint32),
         }
         with open(path, "wb") as fh:
-            pickle.dump(data, fh, protocol=2)
+            pickle.dump(data, fh, protocol=protocol)
     finally:
         del sys.modules["chumpy"], sys.modules["chumpy.ch"]
 
@@ -100,6 +100,46 @@ def test_real_smpl_format_pickle_path(tmp_path):
     assert model.name == "smpl" and model.source.endswith("SMPL_NEUTRAL.pkl")
     out = model(**model.zero_params(1))
     assert np.allclose(out.vertices[0].numpy(), arrays["v_template"], atol=1e-5)
+
+
+def test_python2_style_pickle_loads(tmp_path):
+    """Protocol 1 writes the Python 2 names (copy_reg._reconstructor, __builtin__.object) of the original files."""
+    arrays = read_smpl_arrays(DEFAULT_BODY_MODEL)
+    path = tmp_path / "SMPL_NEUTRAL.pkl"
+    _write_fake_smpl_pkl(path, arrays, protocol=1)
+    assert b"copy_reg" in path.read_bytes()
+    got = read_smpl_arrays(path)
+    assert np.allclose(got["J_regressor"], arrays["J_regressor"]) and np.allclose(got["v_template"],
+                                                                                 arrays["v_template"])
+
+
+class _Runs:
+    """Unpickling this calls ``call(*args)``: what a crafted model file does."""
+
+    def __init__(self, call, *args):
+        self.call, self.args = call, args
+
+    def __reduce__(self):
+        return self.call, self.args
+
+
+@pytest.mark.parametrize("make", [
+    lambda marker: _Runs(__import__("os").system, f"touch {marker}"),
+    lambda marker: _Runs(eval, f"open({str(marker)!r}, 'w')"),
+    lambda marker: _Runs(__import__("subprocess").Popen, ["touch", str(marker)]),
+    lambda marker: _Runs(sp.load_npz, str(marker)),  # a scipy.sparse name that is not a matrix class
+    lambda marker: _Runs(np.load, str(marker)),
+], ids=["os.system", "eval", "Popen", "scipy.sparse.load_npz", "numpy.load"])
+def test_pickle_that_runs_code_is_refused(tmp_path, make):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "SMPL_NEUTRAL.pkl"
+    arrays = read_smpl_arrays(DEFAULT_BODY_MODEL)
+    path.write_bytes(pickle.dumps({"v_template": arrays["v_template"], "evil": make(marker)}, protocol=2))
+    with pytest.raises(UnsafePickle, match="refusing to load .* SMPL files hold only"):
+        read_smpl_arrays(path)
+    with pytest.raises(UnsafePickle):
+        load_body_model(path)
+    assert not marker.exists()
 
 
 def test_checkpoint_refuses_another_body_model(tmp_path):
