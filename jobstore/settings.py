@@ -35,6 +35,12 @@ class Settings(BaseSettings):
 
     # --- API ---------------------------------------------------------------------------------------
     api_keys: str = Field("", description="Comma-separated API keys; empty = no auth on /v1.")
+    allow_unauthenticated_public: bool = Field(False, description="Let `nficp serve` listen beyond "
+                                               "loopback with no API keys (anyone who reaches it can submit "
+                                               "and read every job); without it, it refuses to start.")
+    auth_failures_per_minute: int = Field(20, ge=0, description="Missing or wrong API keys one client "
+                                          "address may send per minute; past that every /v1 request from "
+                                          "it is 429 (Retry-After) until the minute ends. 0 = unlimited.")
     rate_limit_per_minute: int = Field(1200, ge=0, description="Requests per minute per API key (or client "
                                        "address without auth) on /v1; 0 = unlimited.")
     cors_origins: str = Field("", description="Comma-separated allowed CORS origins; empty = CORS off.")

@@ -16,12 +16,16 @@ def _digest(s: str) -> str:
     return hashlib.sha256(s.encode()).hexdigest()[:24]
 
 
+def _address(request: Request) -> str:
+    return "addr:" + _digest(request.client.host if request.client else "unknown")
+
+
 def principal_of(request: Request) -> str:
     """Who is calling: a hash of their API key (keys are never stored), or their address without auth."""
     state = request.app.state.svc
     keys = state.settings.api_key_list
     if not keys:
-        return "addr:" + _digest(request.client.host if request.client else "unknown")
+        return _address(request)
     given = request.headers.get("x-api-key")
     auth = request.headers.get("authorization", "")
     if not given and auth.lower().startswith("bearer "):
@@ -32,27 +36,51 @@ def principal_of(request: Request) -> str:
     return "key:" + _digest(given)
 
 
-def rate_limit(state, principal: str) -> None:
-    limit = state.settings.rate_limit_per_minute
-    if limit <= 0:
-        return
-    window = int(time.time() // 60)
-    key = state.store.k("rl", principal, str(window))
+def _too_many(message: str) -> APIError:
+    return APIError(429, "rate_limited", message, headers={"Retry-After": str(60 - int(time.time()) % 60)})
+
+
+def _window_counts(state, incr: list[str], get: list[str] = ()) -> list[int]:
+    """This minute's counters: ``incr`` ones counted up (by this request), ``get`` ones read, in one round
+    trip. Redis down: all 0 (the route itself reports the broker; do not turn that into a 429)."""
+    window = str(int(time.time() // 60))
+    keys_incr = [state.store.k(*name, window) for name in incr]
+    keys_get = [state.store.k(*name, window) for name in get]
+    if not keys_incr and not keys_get:
+        return []
     try:
         pipe = state.redis.pipeline(transaction=False)
-        pipe.incr(key)
-        pipe.expire(key, 120)
-        count = int(pipe.execute()[0])
+        for key in keys_incr:
+            pipe.incr(key)
+            pipe.expire(key, 120)
+        for key in keys_get:
+            pipe.get(key)
+        out = pipe.execute()
     except redis.RedisError:
-        return  # the broker being down is reported by the route itself; do not turn it into a 429
-    if count > limit:
-        retry = 60 - int(time.time()) % 60
-        raise APIError(429, "rate_limited", f"more than {limit} requests per minute",
-                       headers={"Retry-After": str(retry)})
+        return [0] * (len(keys_incr) + len(keys_get))
+    return [int(v) for v in out[:2 * len(keys_incr):2]] + [int(v or 0) for v in out[2 * len(keys_incr):]]
 
 
 def require_principal(request: Request) -> str:
-    principal = principal_of(request)
-    rate_limit(request.app.state.svc, principal)
+    """Authenticate (401) and rate limit (429) a /v1 request. Failed authentications are counted per client
+    address: past ``auth_failures_per_minute`` every request from it is refused until the minute ends, a
+    right key included (so keys cannot be guessed at speed)."""
+    state = request.app.state.svc
+    s = state.settings
+    fail_limit = s.auth_failures_per_minute if s.api_key_list else 0
+    failures = ("authfail", _address(request))
+    blocked = _too_many(f"more than {fail_limit} failed authentications per minute from this address")
+    try:
+        principal = principal_of(request)
+    except APIError:
+        if fail_limit and _window_counts(state, [failures])[0] > fail_limit:
+            raise blocked from None
+        raise
+    limit = s.rate_limit_per_minute
+    counts = _window_counts(state, [("rl", principal)] if limit > 0 else [], [failures] if fail_limit else [])
+    if fail_limit and counts[-1] > fail_limit:
+        raise blocked
+    if limit > 0 and counts[0] > limit:
+        raise _too_many(f"more than {limit} requests per minute")
     request.state.principal = principal
     return principal

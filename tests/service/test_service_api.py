@@ -269,7 +269,8 @@ def test_correspondence_requests_are_checked(client, env):
 
 
 def test_every_v1_route_needs_a_key_when_configured(make_client):
-    client = make_client(api_keys="k-one,k-two")
+    # 30 wrong keys in a row from one address: past auth_failures_per_minute that is a 429 (test_service_safety.py)
+    client = make_client(api_keys="k-one,k-two", auth_failures_per_minute=0)
     jid = "0" * 32
     calls = [("post", "/v1/jobs"), ("get", f"/v1/jobs/{jid}"), ("delete", f"/v1/jobs/{jid}"),
              ("get", f"/v1/jobs/{jid}/result"), ("get", f"/v1/jobs/{jid}/mesh"),
