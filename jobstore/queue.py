@@ -53,3 +53,22 @@ def queue_depth(client, settings: Settings) -> int:
     for step in (3, 6, 9):
         pipe.llen(f"{base}\x06\x16{step}")
     return int(sum(pipe.execute()))
+
+
+def task_for(kind: str) -> str:
+    from .records import KIND_REGISTER
+
+    return REGISTER_TASK if kind == KIND_REGISTER else CORRESPOND_TASK
+
+
+def queue_for(settings: Settings, options: dict) -> str:
+    """The queue a job goes to: the GPU workers' for ``device: cuda`` when a GPU queue is configured, else
+    the default one (as the API routes a submit)."""
+    if options.get("device") == "cuda" and settings.gpu_queue:
+        return settings.gpu_queue
+    return settings.queue
+
+
+def send_job(producer: Celery, settings: Settings, job) -> None:
+    """Send the message of ``job`` (a ``jobstore.Job``) by task name; task id = job id."""
+    producer.send_task(task_for(job.kind), args=[job.id], task_id=job.id, queue=queue_for(settings, job.options))

@@ -6,18 +6,25 @@ Layout, all under ``<prefix>:``:
 - ``status:<status>``      set of job ids per status (metrics, operators)
 - ``idem:<scope>:<key>``   string: Idempotency-Key -> job or batch id
 - ``batch:<id>``           hash: a batch (created_at, job ids in order)
-- ``lease:<id>``           string with TTL: which worker delivery is running a job right now
+- ``lease:<id>``           string with a short TTL (``lease_seconds``): the run of a job is alive. Its
+                           worker renews it while the run goes on; a lease that lapsed means the run
+                           died (killed, hard time limit), and the reaper requeues or fails the job
 - ``outbox``               sorted set: jobs whose record exists but whose message is not known to be
                            sent yet (by time); an API that died in between leaves them for a sweep
 - ``finished``             sorted set: terminal jobs by the time they ended, for the retention sweep
 
-Status changes go through one Lua script so the hash and the status sets never disagree, and so a
+Status changes go through Lua scripts so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
+A run owns its job through the hash's ``run`` field (a random token, set when it starts): its terminal
+transitions are refused once the job was requeued or taken over by another run. Nothing but ``create``
+writes a job hash that does not exist, so a write racing an expiry or a delete never leaves a record
+without an id; a corrupt record reads as missing.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 import uuid
@@ -25,6 +32,8 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable
 
 import redis
+
+log = logging.getLogger("nficp.jobstore")
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 STATUSES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED)
@@ -34,26 +43,109 @@ KIND_REGISTER, KIND_CORRESPONDENCE = "register", "correspondence"
 _ID_RE = re.compile(r"^[0-9a-f]{32}$")
 _JSON_FIELDS = ("options", "inputs", "progress", "error", "result", "timings")
 
+# Shared by the scripts below: move a job from status ``cur`` to ``to`` (hash, status sets and, when
+# ``ended`` is a time, the finished set), and the verdict on a running job whose lease lapsed.
+_LUA_COMMON = """
+local function move(job, sets, fin, id, cur, to, extra, ended)
+  for k, v in pairs(extra) do redis.call('HSET', job, k, v) end
+  redis.call('HSET', job, 'status', to)
+  redis.call('SREM', sets .. cur, id)
+  redis.call('SADD', sets .. to, id)
+  if ended ~= '' then redis.call('ZADD', fin, ended, id) end
+end
+local function lapsed_verdict(job, now, max_attempts)
+  local deadline = tonumber(redis.call('HGET', job, 'deadline') or '')
+  if deadline and now >= deadline then return 'timeout' end
+  if tonumber(redis.call('HGET', job, 'attempts') or '0') >= max_attempts then return 'too_many_attempts' end
+  return nil
+end
+local function fail(job, sets, fin, id, cur, code, messages, now)
+  move(job, sets, fin, id, cur, 'failed', {error = cjson.encode({code = code, message = messages[code]}),
+       finished_at = now, updated_at = now, run = ''}, now)
+end
+"""
+
 # KEYS[1] job hash, KEYS[2] status-set prefix, KEYS[3] finished zset; ARGV[1] new status, ARGV[2] JSON
 # list of allowed current statuses (empty list = any), ARGV[3] JSON object of extra fields, ARGV[4] the
-# time, when the new status is terminal ('' otherwise). Returns 1 if moved, 0 if refused, -1 if the job
-# does not exist.
-_TRANSITION = """
+# time, when the new status is terminal ('' otherwise), ARGV[5] the run token that must own the job (''
+# = any). Returns 1 if moved, 0 if refused, -1 if the job does not exist (or has no id: corrupt).
+_TRANSITION = _LUA_COMMON + """
 local cur = redis.call('HGET', KEYS[1], 'status')
-if not cur then return -1 end
+local id = redis.call('HGET', KEYS[1], 'id')
+if not cur or not id then return -1 end
 local allowed = cjson.decode(ARGV[2])
 if #allowed > 0 then
   local ok = false
   for _, s in ipairs(allowed) do if s == cur then ok = true end end
   if not ok then return 0 end
 end
-local extra = cjson.decode(ARGV[3])
-for k, v in pairs(extra) do redis.call('HSET', KEYS[1], k, v) end
-redis.call('HSET', KEYS[1], 'status', ARGV[1])
+if ARGV[5] ~= '' and redis.call('HGET', KEYS[1], 'run') ~= ARGV[5] then return 0 end
+move(KEYS[1], KEYS[2], KEYS[3], id, cur, ARGV[1], cjson.decode(ARGV[3]), ARGV[4])
+return 1
+"""
+
+# Start a run. KEYS[1] job, KEYS[2] status-set prefix, KEYS[3] finished zset, KEYS[4] lease; ARGV[1] run
+# token, ARGV[2] lease ms, ARGV[3] now, ARGV[4] max attempts, ARGV[5] the run's deadline, ARGV[6] worker
+# name, ARGV[7] JSON {code: message} for the failures. Returns {verdict, detail}: {'started', attempt},
+# {'busy', ''} (a live run holds the lease), {'failed', code}, {'missing', ''} or {<terminal status>, ''}.
+_START = _LUA_COMMON + """
+local cur = redis.call('HGET', KEYS[1], 'status')
 local id = redis.call('HGET', KEYS[1], 'id')
-redis.call('SREM', KEYS[2] .. cur, id)
-redis.call('SADD', KEYS[2] .. ARGV[1], id)
-if ARGV[4] ~= '' then redis.call('ZADD', KEYS[3], ARGV[4], id) end
+if not cur or not id then return {'missing', ''} end
+if cur ~= 'queued' and cur ~= 'running' then return {cur, ''} end
+if redis.call('EXISTS', KEYS[4]) == 1 then return {'busy', ''} end
+local now, max_attempts = tonumber(ARGV[3]), tonumber(ARGV[4])
+local messages = cjson.decode(ARGV[7])
+if cur == 'running' then  -- its last run died without a word
+  local verdict = lapsed_verdict(KEYS[1], now, max_attempts)
+  if verdict then fail(KEYS[1], KEYS[2], KEYS[3], id, cur, verdict, messages, ARGV[3]) return {'failed', verdict} end
+end
+local attempt = redis.call('HINCRBY', KEYS[1], 'attempts', 1)
+if attempt > max_attempts then
+  fail(KEYS[1], KEYS[2], KEYS[3], id, cur, 'too_many_attempts', messages, ARGV[3])
+  return {'failed', 'too_many_attempts'}
+end
+redis.call('SET', KEYS[4], ARGV[1], 'PX', ARGV[2])
+move(KEYS[1], KEYS[2], KEYS[3], id, cur, 'running', {started_at = ARGV[3], updated_at = ARGV[3], worker = ARGV[6],
+     run = ARGV[1], deadline = ARGV[5]}, '')
+return {'started', tostring(attempt)}
+"""
+
+# Keep a run's lease alive while the run still owns a running job. KEYS[1] job, KEYS[2] lease; ARGV[1]
+# token, ARGV[2] lease ms. Returns 1 if renewed, 0 if the run no longer owns the job.
+_RENEW = """
+if redis.call('HGET', KEYS[1], 'run') == ARGV[1] and redis.call('HGET', KEYS[1], 'status') == 'running' then
+  redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
+  return 1
+end
+return 0
+"""
+
+# A running job whose lease lapsed: fail it (timeout past its deadline, too_many_attempts once its
+# attempts are used up) or put it back to queued (and into the outbox, so its message is sent again even
+# if the reaper dies now). KEYS[1] job, KEYS[2] status-set prefix, KEYS[3] finished zset, KEYS[4] lease,
+# KEYS[5] outbox; ARGV[1] now, ARGV[2] max attempts, ARGV[3] JSON messages, ARGV[4] the job id.
+_REAP = _LUA_COMMON + """
+local cur = redis.call('HGET', KEYS[1], 'status')
+if cur ~= 'running' then
+  if not cur then redis.call('SREM', KEYS[2] .. 'running', ARGV[4]) end  -- record gone: drop the entry
+  return 'skip'
+end
+if redis.call('EXISTS', KEYS[4]) == 1 then return 'alive' end
+local verdict = lapsed_verdict(KEYS[1], tonumber(ARGV[1]), tonumber(ARGV[2]))
+if verdict then
+  fail(KEYS[1], KEYS[2], KEYS[3], ARGV[4], cur, verdict, cjson.decode(ARGV[3]), ARGV[1])
+  return verdict
+end
+move(KEYS[1], KEYS[2], KEYS[3], ARGV[4], cur, 'queued', {run = '', updated_at = ARGV[1]}, '')
+redis.call('ZADD', KEYS[5], ARGV[1], ARGV[4])
+return 'requeued'
+"""
+
+# Set fields of a job only if its record exists (HSET alone would create a hash without an id).
+_UPDATE = """
+if redis.call('HEXISTS', KEYS[1], 'id') == 0 then return 0 end
+redis.call('HSET', KEYS[1], unpack(ARGV))
 return 1
 """
 
@@ -92,6 +184,18 @@ class Job:
     @property
     def terminal(self) -> bool:
         return self.status in TERMINAL
+
+    @classmethod
+    def parse(cls, job_key: str, h: dict[str, str]) -> "Job | None":
+        """The job of a stored hash; None for no hash or a corrupt one (no id or status, bad JSON), which
+        the API then answers as unknown (404) instead of failing on it."""
+        if not h:
+            return None
+        try:
+            return cls.from_hash(h)
+        except (KeyError, ValueError, TypeError):
+            log.warning("corrupt job record %s (fields: %s): treated as missing", job_key, sorted(h)[:20])
+            return None
 
     @classmethod
     def from_hash(cls, h: dict[str, str]) -> "Job":
@@ -147,6 +251,10 @@ class JobStore:
         self.r = client
         self.prefix = prefix
         self._transition = self.r.register_script(_TRANSITION)
+        self._start = self.r.register_script(_START)
+        self._renew = self.r.register_script(_RENEW)
+        self._reap = self.r.register_script(_REAP)
+        self._update = self.r.register_script(_UPDATE)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "nficp") -> "JobStore":
@@ -199,23 +307,28 @@ class JobStore:
     def get(self, job_id: str) -> Job | None:
         if not valid_id(job_id):
             return None
-        h = self.r.hgetall(self.k("job", job_id))
-        return Job.from_hash(h) if h else None
+        key = self.k("job", job_id)
+        return Job.parse(key, self.r.hgetall(key))
 
     def status(self, job_id: str) -> str | None:
         return self.r.hget(self.k("job", job_id), "status")
 
-    def update(self, job_id: str, **fields: Any) -> None:
-        """Set fields that are not the status (progress, timings...)."""
+    def update(self, job_id: str, **fields: Any) -> bool:
+        """Set fields that are not the status (progress, timings...), only if the job's record exists: an
+        update racing an expiry or a delete writes nothing. Returns whether it wrote."""
         fields["updated_at"] = time.time()
-        self.r.hset(self.k("job", job_id), mapping=_encode(fields))
+        flat = [x for kv in _encode(fields).items() for x in kv]
+        return bool(self._update(keys=[self.k("job", job_id)], args=flat))
 
-    def transition(self, job_id: str, to: str, allowed_from: Iterable[str] = (), **fields: Any) -> int:
+    def transition(self, job_id: str, to: str, allowed_from: Iterable[str] = (), run: str = "",
+                   **fields: Any) -> int:
+        """Move a job to ``to`` if it is in one of ``allowed_from`` (any, if empty) and, when ``run`` is
+        given, still owned by that run. Returns 1 if moved, 0 if refused, -1 if there is no such job."""
         now = fields["updated_at"] = time.time()
         return int(self._transition(
             keys=[self.k("job", job_id), self.k("status", ""), self.k("finished")],
             args=[to, json.dumps(list(allowed_from)), json.dumps(_encode(fields)),
-                  repr(now) if to in TERMINAL else ""],
+                  repr(now) if to in TERMINAL else "", run],
         ))
 
     def finished_before(self, t: float, limit: int = 500) -> list[str]:
@@ -241,7 +354,57 @@ class JobStore:
             pipe.scard(self.k("status", s))
         return dict(zip(STATUSES, (int(n) for n in pipe.execute())))
 
-    # --- leases: one live run per job ----------------------------------------------------------------
+    # --- runs and leases: one live run per job, and no job left running by a dead one ---------------
+    def start_run(self, job_id: str, token: str, *, lease_s: float, max_attempts: int, time_limit_s: float,
+                  worker: str, messages: dict[str, str]) -> tuple[str, str]:
+        """Atomically: count an attempt, take the lease (``lease_s``) and mark the job running, owned by
+        ``token``, with a deadline ``time_limit_s`` from now. Returns ``("started", attempt)``, ``("busy",
+        "")`` when a live run holds the lease, ``("failed", code)`` when the job ended instead (its last run
+        died past its deadline: ``timeout``; its attempts are used up: ``too_many_attempts``, with the
+        messages given), ``("missing", "")``, or ``(<terminal status>, "")``."""
+        now = time.time()
+        verdict, detail = self._start(
+            keys=[self.k("job", job_id), self.k("status", ""), self.k("finished"), self.k("lease", job_id)],
+            args=[token, max(1, int(lease_s * 1000)), repr(now), int(max_attempts), repr(now + time_limit_s),
+                  worker, json.dumps(messages)])
+        return str(verdict), str(detail)
+
+    def renew_lease(self, job_id: str, token: str, lease_s: float) -> bool:
+        """Extend the lease of run ``token``; False once the run no longer owns a running job."""
+        return bool(self._renew(keys=[self.k("job", job_id), self.k("lease", job_id)],
+                                args=[token, max(1, int(lease_s * 1000))]))
+
+    def run_state(self, job_id: str, token: str) -> str:
+        """``ok`` while run ``token`` owns the running job; ``canceled`` when the job was canceled or
+        deleted; ``lost`` when it was requeued, failed or taken over by another run."""
+        status, run = self.r.hmget(self.k("job", job_id), ["status", "run"])
+        if status in (None, CANCELED):
+            return "canceled"
+        return "ok" if status == RUNNING and run == token else "lost"
+
+    def reap_lapsed(self, *, max_attempts: int, messages: dict[str, str], now: float | None = None) -> dict[str, str]:
+        """For every running job whose lease lapsed (its run died): fail it (``timeout`` past its
+        deadline, ``too_many_attempts`` with its attempts used up) or put it back to queued, in the
+        outbox. Atomic per job, so any number of reapers may run at once. Returns {job id: verdict} for
+        the jobs acted on (``requeued``, ``timeout`` or ``too_many_attempts``)."""
+        ids = sorted(self.r.smembers(self.k("status", RUNNING)))
+        if not ids:
+            return {}
+        pipe = self.r.pipeline(transaction=False)
+        for job_id in ids:
+            pipe.exists(self.k("lease", job_id))
+        lapsed = [j for j, alive in zip(ids, pipe.execute()) if not alive]
+        now = time.time() if now is None else now
+        out = {}
+        for job_id in lapsed:
+            verdict = self._reap(
+                keys=[self.k("job", job_id), self.k("status", ""), self.k("finished"), self.k("lease", job_id),
+                      self.k("outbox")],
+                args=[repr(now), int(max_attempts), json.dumps(messages), job_id])
+            if verdict not in ("skip", "alive"):
+                out[job_id] = str(verdict)
+        return out
+
     def acquire_lease(self, job_id: str, token: str, ttl_s: int) -> bool:
         return bool(self.r.set(self.k("lease", job_id), token, nx=True, ex=max(1, int(ttl_s))))
 
@@ -302,4 +465,4 @@ class JobStore:
         pipe = self.r.pipeline(transaction=False)
         for j in job_ids:
             pipe.hgetall(self.k("job", j))
-        return [Job.from_hash(h) if h else None for h in pipe.execute()]
+        return [Job.parse(self.k("job", j), h) for j, h in zip(job_ids, pipe.execute())]

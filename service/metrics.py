@@ -13,6 +13,8 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from jobstore.queue import queue_depth
 from jobstore.telemetry import STAGE_BUCKETS
 
+from .state import split_workers
+
 log = logging.getLogger("nficp.api")
 
 
@@ -27,7 +29,7 @@ class ServiceCollector:
             depth = queue_depth(st.redis, st.settings)
             stages = st.telemetry.stage_histograms()
             upload = st.telemetry.upload_bytes()
-            workers = [w for w in st.telemetry.live_workers() if w.get("model_loaded")]
+            workers, failed = split_workers(st.telemetry.live_workers())
         except redis.RedisError as e:
             log.warning("metrics: broker unreachable: %s", e)
             up = GaugeMetricFamily("nficp_broker_up", "1 if the broker answered this scrape")
@@ -47,6 +49,10 @@ class ServiceCollector:
         w = GaugeMetricFamily("nficp_workers_ready", "Worker processes with the engine loaded")
         w.add_metric([], len(workers))
         yield w
+        f = GaugeMetricFamily("nficp_workers_engine_failed", "Worker processes that could not load the engine "
+                              "(their worker stopped taking jobs)")
+        f.add_metric([], len(failed))
+        yield f
         u = CounterMetricFamily("nficp_upload_bytes", "Bytes of accepted uploads")
         u.add_metric([], upload)
         yield u

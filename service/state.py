@@ -12,6 +12,13 @@ from jobstore import ArtifactStore, JobStore, Settings, Telemetry
 from jobstore.queue import make_producer
 
 
+def split_workers(live: list[dict]) -> tuple[list[dict], list[dict]]:
+    """Among live worker heartbeats: (the processes with the engine loaded, those whose engine failed to
+    load and whose worker stopped taking jobs)."""
+    return ([w for w in live if w.get("model_loaded") and not w.get("error")],
+            [w for w in live if w.get("error")])
+
+
 @dataclass
 class ServiceState:
     settings: Settings
@@ -32,19 +39,23 @@ class ServiceState:
 
     def readiness(self) -> dict:
         """Broker reachable and a worker with the engine loaded heard from lately; cached for a few
-        seconds so a probe storm does not become a Redis storm."""
+        seconds so a probe storm does not become a Redis storm. Worker processes that could not load
+        their engine (their worker stopped taking jobs) are named in ``detail``."""
         now = time.monotonic()
         if self._ready_cache and now - self._ready_cache[0] < self.settings.readiness_cache_seconds:
             return self._ready_cache[1]
         out = {"ready": False, "broker": False, "workers": 0, "checkpoints": [], "detail": None}
         try:
             out["broker"] = bool(self.redis.ping())
-            workers = [w for w in self.telemetry.live_workers() if w.get("model_loaded")]
+            workers, failed = split_workers(self.telemetry.live_workers())
             out["workers"] = len(workers)
             out["checkpoints"] = sorted({str(w.get("checkpoint_id")) for w in workers})
             out["ready"] = out["workers"] > 0
-            if not out["ready"]:
-                out["detail"] = "no worker with the engine loaded has answered yet"
+            notes = [] if out["ready"] else ["no worker with the engine loaded has answered yet"]
+            if failed:
+                notes.append(f"{len(failed)} worker process(es) could not load the engine and stopped taking "
+                             f"jobs ({'; '.join(sorted({str(w['error']) for w in failed}))}): see their logs")
+            out["detail"] = "; ".join(notes) or None
         except redis.RedisError as e:
             out["detail"] = f"broker unreachable: {e.__class__.__name__}"
         self._ready_cache = (now, out)

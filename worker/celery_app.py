@@ -7,6 +7,8 @@ Why each setting:
 - time limits strictly below the broker's ``visibility_timeout`` (checked by Settings): Redis re-delivers
   an unacked message after that timeout, which must only happen once its first run is surely dead.
 - ``worker_max_memory_per_child``: a process whose memory crept up is replaced after its job.
+- ``worker.guard.EngineGuard``: the worker stops consuming once a pool process cannot load its engine,
+  and runs the reaper of jobs whose run died (lapsed lease).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from celery import Celery
 
 from jobstore.queue import base_config
 from jobstore.settings import Settings, get_settings
+
+from .guard import EngineGuard
 
 
 def make_celery(settings: Settings | None = None) -> Celery:
@@ -36,6 +40,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
         broker_connection_max_retries=None,
     )
     app.conf.nficp_settings = settings
+    app.steps["consumer"].add(EngineGuard)
     # Register tasks (by name) and the per-process engine hooks.
     app.conf.imports = ("worker.tasks",)
     return app

@@ -1,11 +1,17 @@
 """One engine per worker process: loaded in the pool child (never in the parent, which forks the
 children), in a background thread started from ``worker_process_init`` so that signal returns at once.
 A heartbeat thread tells /readyz that this process is alive and whether its engine is loaded.
+
+A child whose engine failed to load (or did not load in ``engine_load_timeout``) takes no job: it sets
+a flag in memory shared with the worker's main process (an anonymous shared mapping made before the
+pool forks), whose ``worker.guard`` step then stops consuming the queue, and hands back any message it
+got (the job stays queued for healthy workers). Its heartbeat says so, and /readyz and /metrics count it.
 """
 
 from __future__ import annotations
 
 import logging
+import mmap
 import threading
 import time
 
@@ -17,7 +23,35 @@ log = logging.getLogger("nficp.worker")
 
 _loaded = threading.Event()
 _lock = threading.Lock()
-_state: dict = {"engine": None, "error": None, "started": False, "stop": threading.Event()}
+_state: dict = {"engine": None, "error": None, "started": False, "stop": threading.Event(), "beat": None}
+
+# Byte 0: a process of this worker could not load its engine (set by the child). Byte 1: the worker's
+# main process stopped consuming because of it (set by the parent). Shared across the pool's forks.
+_flags = mmap.mmap(-1, 2)
+
+
+class EngineUnavailable(Exception):
+    pass
+
+
+def engine_failed() -> bool:
+    return _flags[0] == 1
+
+
+def consumer_stopped() -> bool:
+    return _flags[1] == 1
+
+
+def mark_consumer_stopped() -> None:
+    _flags[1] = 1
+
+
+def _failed(error: str) -> None:
+    _state["error"] = error  # public: no exception text or paths (the log has them)
+    _flags[0] = 1
+    beat = _state["beat"]
+    if beat is not None:
+        beat()  # tell /readyz now, not at the next beat
 
 
 def _load(settings) -> None:
@@ -28,23 +62,29 @@ def _load(settings) -> None:
         _state["engine"] = load_engine(checkpoint=settings.checkpoint, device=settings.device)
         log.info("engine loaded in %.1f s (checkpoint %s)", time.perf_counter() - t0,
                  getattr(_state["engine"], "checkpoint_id", "?"))
-    except BaseException as e:  # reported to every job of this process and to /readyz
-        _state["error"] = f"{e.__class__.__name__}: {e}"
-        log.exception("engine failed to load")
+    except BaseException as e:  # reported to /readyz; this worker stops taking jobs
+        log.exception("engine failed to load: this worker takes no jobs")
+        _failed(f"engine failed to load ({e.__class__.__name__})")
     finally:
         _loaded.set()
 
 
 def _heartbeat(settings, client) -> None:
     tel = Telemetry(client, settings.key_prefix)
-    while not _state["stop"].is_set():
+
+    def beat() -> None:
         engine = _state["engine"]
         try:
             tel.heartbeat({"model_loaded": engine is not None, "error": _state["error"],
+                           "consuming": not consumer_stopped(),
                            "checkpoint_id": getattr(engine, "checkpoint_id", None)},
                           ttl_s=settings.heartbeat_seconds * 3)
         except Exception:  # the broker may blink; the next beat tries again
             log.debug("heartbeat failed", exc_info=True)
+
+    _state["beat"] = beat
+    while not _state["stop"].is_set():
+        beat()
         _state["stop"].wait(settings.heartbeat_seconds if _loaded.is_set() else 0.5)
 
 
@@ -58,13 +98,24 @@ def start(settings, client) -> None:
 
 
 def get_engine(settings, client, timeout_s: float):
-    """The process's engine, waiting for its load (a job may arrive before it is done)."""
+    """The process's engine, waiting for its load (a job may arrive before it is done). Raises
+    EngineUnavailable when it failed to load or is not loaded after ``timeout_s`` (which then counts as
+    a failure: the worker stops taking jobs)."""
     start(settings, client)  # solo/threads pools have no worker_process_init: start lazily
     if not _loaded.wait(timeout_s):
-        raise TimeoutError(f"engine not loaded after {timeout_s:.0f} s")
+        log.error("engine not loaded after %.0f s: this worker takes no jobs", timeout_s)
+        _failed(f"engine not loaded after {timeout_s:.0f} s")
     if _state["engine"] is None:
-        raise RuntimeError(f"engine failed to load: {_state['error']}")
+        raise EngineUnavailable(_state["error"])
     return _state["engine"]
+
+
+def wait_consumer_stopped(timeout_s: float) -> bool:
+    """After an engine failure: until the worker's main process has stopped consuming (or timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while not consumer_stopped() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return consumer_stopped()
 
 
 def install_signals(get_settings_and_client) -> None:

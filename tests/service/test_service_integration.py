@@ -22,9 +22,11 @@ pytestmark = [needs_pipeline, pytest.mark.timeout(600)]
 
 # Small, fast jobs: the service is under test here, not the engine's accuracy.
 FAST = {"refinement": "none", "nficp_steps": 2}
-# The broker re-delivers an unacked job after VISIBILITY s: short, so the worker-kill test is quick;
-# time limits sit below it as in production.
-VISIBILITY = int(os.environ.get("NFICP_TEST_VISIBILITY", "60"))
+# The broker re-delivers an unacked job after VISIBILITY s; time limits sit below it as in production.
+# A run's lease is LEASE s (renewed while it runs): a job whose worker died is taken back by the reaper
+# once it lapses, long before the broker would re-deliver its message.
+VISIBILITY = int(os.environ.get("NFICP_TEST_VISIBILITY", "120"))
+LEASE = 3
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +34,7 @@ def live(redis_url, tmp_path_factory):
     require_shipped_checkpoint()
     env = Env(redis_url, tmp_path_factory.mktemp("live"), NFICP_VISIBILITY_TIMEOUT=VISIBILITY,
               NFICP_TASK_TIME_LIMIT=VISIBILITY - 5, NFICP_TASK_SOFT_TIME_LIMIT=VISIBILITY - 8,
-              NFICP_UNACKED_RESTORE_INTERVAL=1, NFICP_MAX_ATTEMPTS=3)
+              NFICP_UNACKED_RESTORE_INTERVAL=1, NFICP_MAX_ATTEMPTS=3, NFICP_LEASE_SECONDS=LEASE)
     worker = env.start_worker()
     api, url = env.start_api()
     env.wait_worker_ready(worker)
@@ -179,14 +181,15 @@ def test_worker_sigkilled_mid_job_still_succeeds_with_a_new_worker(live):
     job = submit(live.client, body_scan_bytes(7), options={"refinement": "none", "nficp_steps": 10})
     running = wait_status(live.client.get, job["id"], {"running", "succeeded"})
     assert running["status"] == "running", "job finished before the kill: make it longer"
-    live.worker.kill()  # SIGKILL the worker's whole process group, mid-job
+    live.worker.kill()  # SIGKILL the worker's whole process group, mid-job: its message stays unacked
     t_kill = time.monotonic()
     assert live.client.get(f"/v1/jobs/{job['id']}").json()["status"] == "running"
     live.worker = live.start_worker()
-    fin = wait_status(live.client.get, job["id"], {"succeeded", "failed"}, timeout_s=VISIBILITY + 300)
+    fin = wait_status(live.client.get, job["id"], {"succeeded", "failed"}, timeout_s=VISIBILITY)
     assert fin["status"] == "succeeded", fin
     assert fin["attempts"] == 2  # the killed run, then the one that finished
-    assert time.monotonic() - t_kill >= VISIBILITY * 0.5  # it came back through the broker's redelivery
+    # It came back through the lapsed lease (the new worker's reaper), not the broker's redelivery.
+    assert time.monotonic() - t_kill < VISIBILITY
     assert live.client.get(fin["links"]["mesh"]).status_code == 200
 
 
@@ -206,5 +209,8 @@ def test_worker_side_bad_scan_and_unexpected_error_end_as_failed_jobs(live):
     b = wait_status(live.client.get, missing, {"succeeded", "failed"}, timeout_s=120)
     assert a["status"] == "failed" and a["error"]["code"] in ("unparsable", "too_few_points", "empty"), a
     assert b["status"] == "failed" and b["error"]["code"] == "internal_error", b
+    for err in (a["error"], b["error"]):  # no internal exception text, no paths: those are in the worker's log
+        assert "/" not in err["message"] and str(live.data_dir) not in err["message"], err
+    assert "Error" not in b["error"]["message"], b
     assert live.worker.alive()
     assert live.client.get("/readyz").status_code == 200
