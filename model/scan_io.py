@@ -226,6 +226,79 @@ def _decode_text(data: bytes, file_type: str) -> str:
         return data.decode("latin-1")
 
 
+#: Text is read in windows of this many bytes, each ending at a line end, so that no upload is ever split
+#: into one Python string per line at once (a line costs ~50 bytes of overhead: ten times a short row).
+#: It is also the longest line accepted: no row of a point cloud or mesh comes near it.
+MAX_LINE_BYTES = 64 * 1024
+
+
+def _text_windows(data: bytes, file_type: str, start: int = 0, stop: int | None = None):
+    """The lines of ``data[start:stop]``, one window (a list of str, at most ~64 kB of text) at a time.
+
+    NUL bytes mean binary data: refused. A UTF-8 byte-order mark is skipped; the rest is read as Latin-1,
+    which never fails (the numbers are ASCII either way; only comments and names could be anything).
+    A line longer than :data:`MAX_LINE_BYTES` is refused: a hostile single line would otherwise be split
+    into millions of tokens at once."""
+    stop = len(data) if stop is None else stop
+    if data.find(b"\x00", start, stop) >= 0:
+        raise _unparsable(file_type, "binary data where text was expected")
+    pos = start + 3 if data.startswith(b"\xef\xbb\xbf", start) else start
+    while pos < stop:
+        end = min(stop, pos + MAX_LINE_BYTES)
+        if end < stop:
+            nl = data.rfind(b"\n", pos, end)
+            if nl < 0:
+                raise _unparsable(file_type, f"a line longer than {MAX_LINE_BYTES} bytes: not a scan")
+            end = nl + 1
+        yield data[pos:end].decode("latin-1").splitlines()
+        pos = end
+
+
+class _StreamCheck:
+    """The refusals of :func:`_check_points` and :func:`_check_faces`, made on chunks of points as a loader
+    yields them: same codes and counts, without ever holding the scan's points. What
+    :func:`check_scan_file` uses for formats it can read in pieces."""
+
+    def __init__(self, file_type: str, caps: _Caps):
+        self.file_type, self.caps = file_type, caps
+        self.n = self.bad = self.faces = 0
+        self.distinct: set[bytes] = set()
+
+    def add(self, pts: np.ndarray) -> None:
+        pts = np.asarray(pts)
+        self.n += len(pts)
+        if self.n > self.caps.max_points:
+            raise _too_many_points(self.n, self.caps.max_points, "points (or more)")
+        if pts.dtype.kind == "f":
+            finite = np.isfinite(pts).all(axis=1)
+            self.bad += int(len(pts) - finite.sum())
+            if not finite.all():
+                pts = pts[finite]
+        if len(self.distinct) < self.caps.min_points and len(pts) and (pts == pts[0]).all():
+            self.distinct.add((np.asarray(pts[0], dtype=np.float64) + 0.0).tobytes())  # one row, many copies
+        elif len(self.distinct) < self.caps.min_points and len(pts):
+            # by value, as np.unique compares rows (-0.0 == 0.0): float64 with negative zeros folded
+            rows = np.unique(np.asarray(pts, dtype=np.float64) + 0.0, axis=0)
+            for row in rows[: self.caps.min_points]:
+                self.distinct.add(row.tobytes())
+
+    def add_faces(self, count: int) -> None:
+        self.faces += count
+        if self.faces > self.caps.max_faces:
+            raise _too_many_points(self.faces, self.caps.max_faces, "faces (or more)")
+
+    def finish(self) -> int:
+        n, ft = self.n, self.file_type
+        if n == 0:
+            raise ScanError("empty", f"the {ft.upper()} file holds no points", 422)
+        if self.bad:
+            raise ScanError("non_finite", f"{self.bad} of {n} points have NaN or infinite coordinates", 422)
+        if len(self.distinct) < self.caps.min_points:
+            raise ScanError("too_few_points",
+                            f"the scan has fewer than {self.caps.min_points} distinct points ({n} in all)", 422)
+        return n
+
+
 def _parse_xyz_rows(rows: list[str]) -> np.ndarray:
     """(N, 3) float64 from whitespace-separated text rows: the first three numbers of each row.
 
@@ -466,6 +539,62 @@ def _fast_ply_arrays(data: Any, layout: _PlyLayout) -> tuple[np.ndarray, np.ndar
     return pts, f, normals
 
 
+_NON_BLANK = re.compile(rb"\S")
+
+
+def _ascii_ply_declared(data: bytes, parsed: tuple) -> bytes:
+    """An ASCII PLY cut after the rows its header declares; anything but blanks after them is refused.
+
+    trimesh turns every line of the body into an array before it looks at the counts: 120 declared
+    vertices followed by millions of junk lines cost ~60x the upload. Counting line ends costs nothing."""
+    _, elements, body_start = parsed
+    need, pos = sum(e.count for e in elements), body_start
+    window = 1 << 20
+    while need > 0 and pos < len(data):
+        end = min(len(data), pos + window)
+        in_window = data.count(b"\n", pos, end)
+        if in_window < need:
+            need -= in_window
+            pos = end
+            continue
+        for _ in range(need):
+            pos = data.index(b"\n", pos) + 1
+        need = 0
+    if need == 0 and _NON_BLANK.search(data, pos):
+        raise _unparsable("ply", "data after the rows the header declares")
+    return data[:pos] if need == 0 else data
+
+
+def _ascii_ply_vertices(data: bytes, parsed: tuple) -> tuple[np.ndarray, None, np.ndarray | None] | None:
+    """An ASCII PLY of one ``vertex`` element of scalar properties, read in windows of text with numpy:
+    the numbers trimesh would give (each column cast to its declared type), at ~1x the text's size
+    instead of trimesh's ~18x. None for anything else (faces, lists, odd rows): trimesh reads it."""
+    _, elements, body_start = parsed
+    if len(elements) != 1 or elements[0].name != "vertex" or any(t[1] is not None for t in elements[0].types):
+        return None
+    vertex = elements[0]
+    names = [p[0] for p in vertex.props]
+    if len(set(names)) != len(names):
+        return None
+    want = [names.index(c) for c in ("x", "y", "z")]
+    if {"nx", "ny", "nz"} <= set(names):
+        want += [names.index(c) for c in ("nx", "ny", "nz")]
+    types = [np.dtype(_PLY_NUMPY_TYPES[vertex.types[i][0]]) for i in want]
+    parts = []
+    for window in _text_windows(data, "ply", body_start):
+        try:
+            rows = np.loadtxt(window, dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            return None
+        if rows.shape != (len(window), len(names)):
+            return None  # blank lines, ragged rows...: trimesh says what it makes of them
+        parts.append(np.column_stack([rows[:, i].astype(t).astype(np.float64) for i, t in zip(want, types)]))
+    cols = np.concatenate(parts) if parts else np.empty((0, len(want)))
+    if len(cols) != vertex.count:
+        return None
+    return np.ascontiguousarray(cols[:, :3]), None, (cols[:, 3:6] if cols.shape[1] == 6 else None)
+
+
 def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     parsed = _ply_header(data)
     n_vertices, _ = _check_ply_header(data, caps, parsed)
@@ -475,6 +604,12 @@ def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
         layout = _guarded("ply", lambda: _fast_ply_layout(data, parsed))
         if layout is not None:
             return _guarded("ply", lambda: _fast_ply_arrays(data, layout))
+    if parsed[0] == "ascii":
+        data = _ascii_ply_declared(data, parsed)
+        if FAST_PLY:
+            arrays = _ascii_ply_vertices(data, parsed)
+            if arrays is not None:
+                return arrays
     # fix_texture=False: re-indexing vertices by UV would break the file's vertex order;
     # skip_materials + a refusing resolver: a TextureFile comment must never open a file.
     kw = _guarded(
@@ -501,52 +636,65 @@ _OBJ_IGNORED = frozenset(
 )
 
 
-def _load_obj(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
-    """Minimal, strict OBJ reader: ``v`` lines in order, ``f`` lines fan-triangulated.
+def _obj_chunks(data: bytes, caps: _Caps):
+    """Minimal, strict OBJ reader: ``v`` lines in order, ``f`` lines fan-triangulated; yields
+    ((k, 3) float64 positions, (m, 3) int64 triangles or None) per window of text.
 
     Not trimesh's OBJ loader: with texture or normal indices it duplicates vertices (``unmerge_faces``),
     which would break the one-entry-per-input-vertex contract, and it looks up ``mtllib`` files.
     Here only positions matter, ``mtllib`` is ignored, and a file with no vertex statements is refused.
+    The caps are checked as the statements come, so a hostile file fails at the first row past them.
     """
-    text = _decode_text(data, "obj").replace("\\\r\n", " ").replace("\\\n", " ")
-    v_rows: list[str] = []
-    faces: list[tuple[int, int, int]] = []
-    unknown = 0
-    content = 0
-    for lineno, raw in enumerate(text.splitlines(), 1):
-        line = raw.strip()
-        if not line or line[0] == "#":
-            continue
-        content += 1
-        parts = line.split(None, 1)
-        key, rest = parts[0], (parts[1] if len(parts) > 1 else "")
-        if key == "v":
-            v_rows.append(rest)
-            if len(v_rows) > caps.max_points:
-                raise _too_many_points(len(v_rows), caps.max_points, "vertices (or more)")
-        elif key == "f":
-            idx = []
-            for tok in rest.split():
-                head = tok.split("/", 1)[0]
-                try:
-                    i = int(head)
-                except ValueError:
-                    raise _unparsable("obj", f"line {lineno}: bad face index {tok!r}") from None
-                # OBJ is 1-based; negative indices count back from the vertices read so far
-                j = i - 1 if i > 0 else len(v_rows) + i
-                if i == 0 or not 0 <= j < len(v_rows):
-                    raise _unparsable("obj", f"line {lineno}: face index {i} out of range")
-                idx.append(j)
-            if len(idx) < 3:
-                raise _unparsable("obj", f"line {lineno}: a face needs at least 3 vertices")
-            faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
-            if len(faces) > caps.max_faces:
-                raise _too_many_points(len(faces), caps.max_faces, "faces (or more)")
-        elif key in _OBJ_IGNORED:
-            continue
-        else:
-            unknown += 1
-    if not v_rows:
+    n_v = unknown = content = lineno = 0
+    pending = ""
+    for window in _text_windows(data, "obj"):
+        v_rows: list[str] = []
+        faces: list[tuple[int, int, int]] = []
+        for raw in window:
+            lineno += 1
+            if raw.endswith("\\"):  # a continuation: the statement goes on on the next line
+                pending += raw[:-1] + " "
+                if len(pending) > MAX_LINE_BYTES:
+                    raise _unparsable("obj", f"line {lineno}: a statement longer than {MAX_LINE_BYTES} bytes")
+                continue
+            line, pending = (pending + raw).strip(), ""
+            if not line or line[0] == "#":
+                continue
+            content += 1
+            parts = line.split(None, 1)
+            key, rest = parts[0], (parts[1] if len(parts) > 1 else "")
+            if key == "v":
+                v_rows.append(rest)
+                n_v += 1
+                if n_v > caps.max_points:
+                    raise _too_many_points(n_v, caps.max_points, "vertices (or more)")
+            elif key == "f":
+                idx = []
+                for tok in rest.split():
+                    head = tok.split("/", 1)[0]
+                    try:
+                        i = int(head)
+                    except ValueError:
+                        raise _unparsable("obj", f"line {lineno}: bad face index {tok[:40]!r}") from None
+                    # OBJ is 1-based; negative indices count back from the vertices read so far
+                    j = i - 1 if i > 0 else n_v + i
+                    if i == 0 or not 0 <= j < n_v:
+                        raise _unparsable("obj", f"line {lineno}: face index {i} out of range")
+                    idx.append(j)
+                if len(idx) < 3:
+                    raise _unparsable("obj", f"line {lineno}: a face needs at least 3 vertices")
+                faces.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
+                if len(faces) > caps.max_faces:
+                    raise _too_many_points(len(faces), caps.max_faces, "faces (or more)")
+            elif key in _OBJ_IGNORED:
+                continue
+            else:
+                unknown += 1
+        # x y z [w] or x y z r g b: the first three numbers are the position
+        pts = _guarded("obj", lambda: _parse_xyz_rows(v_rows)) if v_rows else np.empty((0, 3))
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3) if faces else None
+        yield pts, f
+    if not n_v:
         if content == 0:
             raise ScanError("empty", "the OBJ file holds no vertices", 422)
         raise _unparsable("obj", "no vertex ('v') statements: not an OBJ file")
@@ -554,10 +702,26 @@ def _load_obj(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
         # mostly unknown statements: this is some other text that happens to have a 'v ' line
         raise _unparsable("obj", f"{unknown} of {content} statements are not OBJ")
 
-    # x y z [w] or x y z r g b: the first three numbers are the position
-    pts = _guarded("obj", lambda: _parse_xyz_rows(v_rows))
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3) if faces else None
-    return pts, f, None
+
+def _load_obj(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
+    pts, faces, n_faces = [], [], 0
+    for p, f in _obj_chunks(data, caps):
+        pts.append(p)
+        if f is not None:
+            faces.append(f)
+            n_faces += len(f)
+            if n_faces > caps.max_faces:
+                raise _too_many_points(n_faces, caps.max_faces, "faces (or more)")
+    return np.concatenate(pts), (np.concatenate(faces) if faces else None), None
+
+
+def _check_obj(data: bytes, caps: _Caps) -> ScanInfo:
+    check = _StreamCheck("obj", caps)
+    for p, f in _obj_chunks(data, caps):  # face indices are checked against the vertices as they come
+        check.add(p)
+        if f is not None:
+            check.add_faces(len(f))
+    return ScanInfo("obj", check.finish(), check.faces)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -582,9 +746,16 @@ def _load_stl(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
 _OFF_HEAD = re.compile(r"\A\s*(?:ST)?C?N?4?n?OFF[ \t]*\r?\n?\s*(\d+)\s+(\d+)", re.IGNORECASE)
 
 
+_OFF_KEYWORD = re.compile(r"\A(?:ST)?C?N?4?n?OFF", re.IGNORECASE)
+
+
 def _load_off(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
-    text = _decode_text(data, "off")
-    stripped = "\n".join(line.split("#", 1)[0] for line in text[:4096].splitlines())
+    """OFF: keyword, vertex and face counts, then exactly that many vertex and face rows (``#`` comments
+    and blank lines ignored). Read in windows, as trimesh's reader would read it (first three numbers of a
+    vertex row; a face row's count, then its indices, quads split in two), but refusing anything after
+    the declared rows, which trimesh ignores after splitting it all into strings."""
+    text = _decode_text(data[:4096], "off")
+    stripped = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
     m = _OFF_HEAD.match(stripped)
     if m is None:
         raise _unparsable("off", "missing 'OFF' header with vertex and face counts")
@@ -595,57 +766,142 @@ def _load_off(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
         raise _too_many_points(nf, caps.max_faces, "faces (declared in the OFF header)")
     if nv == 0:
         raise ScanError("empty", "the OFF file holds no vertices", 422)
-    kw = _guarded("off", lambda: _tm_off.load_off(io.BytesIO(data)))
-    pts = np.asarray(kw["vertices"], dtype=np.float64).reshape(-1, 3)
-    faces = np.asarray(kw.get("faces", []), dtype=np.int64)
-    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
+    head_tokens = 3  # the keyword, then the two counts (the edge count on their line is ignored)
+    pts, faces = [], []
+    seen_v = seen_f = 0
+    for window in _text_windows(data, "off"):
+        v_rows, f_rows = [], []
+        for raw in window:
+            line = raw.split("#", 1)[0].strip()
+            if not line:
+                continue
+            if head_tokens:
+                if head_tokens == 3:
+                    line = _OFF_KEYWORD.sub("", line).strip()
+                    head_tokens = 2
+                    if not line:
+                        continue
+                head_tokens = 0  # the counts line (already read by the header match)
+                continue
+            if seen_v < nv:
+                v_rows.append(line)
+                seen_v += 1
+            elif seen_f < nf:
+                tok = line.split()
+                k = int(tok[0]) if _is_int_token(tok[0]) else -1
+                if k < 3 or len(tok) < k + 1:
+                    raise _unparsable("off", f"bad face row {line[:60]!r}")
+                f_rows.append(tok[1:k + 1])
+                seen_f += 1
+            else:
+                raise _unparsable("off", f"data after the {nv} vertex and {nf} face rows the header declares")
+        if v_rows:
+            pts.append(_guarded("off", lambda: _parse_xyz_rows(v_rows)))
+        if f_rows:
+            faces.append(_guarded("off", lambda: np.asarray(_tm_off.triangulate_quads(f_rows), dtype=np.int64)))
+    if seen_v < nv or seen_f < nf:
+        raise _unparsable("off", f"truncated: {seen_v} of {nv} vertex rows, {seen_f} of {nf} face rows")
+    pts_all = np.concatenate(pts).reshape(-1, 3)
+    f = np.concatenate([x.reshape(-1, x.shape[-1] if x.ndim == 2 else 3) for x in faces]) if faces else None
+    if f is not None and f.size and (f.ndim != 2 or f.shape[1] != 3):
         raise _unparsable("off", "faces are not triangles or quads")
-    return pts, (faces.reshape(-1, 3) if faces.size else None), None
+    if f is not None and f.size and (f.min() < 0 or f.max() >= nv):
+        raise _unparsable("off", "ValueError: OFF file has a face index outside the range of its vertices")
+    return pts_all, (f if f is not None and f.size else None), None
 
 
 # --------------------------------------------------------------------------------------------------
 # XYZ / PTS / TXT
 
 
-def _load_text(data: bytes, file_type: str, caps: _Caps) -> tuple[np.ndarray, None, None]:
-    """Whitespace- (or comma-) separated rows, first three columns x y z; ``#``/``//`` comments.
+def _text_chunks(data: bytes, file_type: str, caps: _Caps):
+    """Whitespace- (or comma-) separated rows, first three columns x y z; ``#``/``//`` comments; yields
+    (k, 3) float64 per window of text, the point cap checked as rows come.
 
     An optional first line holding a single integer is a point count (PTS convention); when present,
     the number of rows must match it, which catches truncated files.
     """
-    text = _decode_text(data, file_type)
-    rows = []
-    for raw in text.splitlines():
-        line = raw.strip()
-        if line and not line.startswith(("#", "//")):
-            rows.append(line.replace(",", " "))
-    if not rows:
-        raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
     declared = None
-    first = rows[0].split()
-    if len(first) == 1 and _is_int_token(first[0]):
-        declared = int(first[0])
-        rows = rows[1:]
-        if declared > caps.max_points:
-            raise _too_many_points(declared, caps.max_points, "points (declared in the header)")
-    if len(rows) > caps.max_points:
-        raise _too_many_points(len(rows), caps.max_points)
-    if not rows:
+    first = True
+    n = 0
+    for window in _text_windows(data, file_type):
+        rows = []
+        for raw in window:
+            line = raw.strip()
+            if line and not line.startswith(("#", "//")):
+                rows.append(line.replace(",", " "))
+        if first and rows:
+            first = False
+            head = rows[0].split()
+            if len(head) == 1 and _is_int_token(head[0]):
+                declared = int(head[0])
+                rows = rows[1:]
+                if declared > caps.max_points:
+                    raise _too_many_points(declared, caps.max_points, "points (declared in the header)")
+        n += len(rows)
+        if n > caps.max_points:
+            raise _too_many_points(n, caps.max_points, "points (or more)")
+        if rows:
+            yield _guarded(file_type, lambda: _parse_xyz_rows(rows))
+    if n == 0:
         raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
-    if declared is not None and declared != len(rows):
-        raise _unparsable(file_type, f"header declares {declared} points, file has {len(rows)} rows")
+    if declared is not None and declared != n:
+        raise _unparsable(file_type, f"header declares {declared} points, file has {n} rows")
 
-    return _guarded(file_type, lambda: _parse_xyz_rows(rows)), None, None
+
+def _load_text(data: bytes, file_type: str, caps: _Caps) -> tuple[np.ndarray, None, None]:
+    return np.concatenate(list(_text_chunks(data, file_type, caps))), None, None
+
+
+def _check_text(data: bytes, file_type: str, caps: _Caps) -> ScanInfo:
+    check = _StreamCheck(file_type, caps)
+    for chunk in _text_chunks(data, file_type, caps):
+        check.add(chunk)
+    return ScanInfo(file_type, check.finish(), 0)
 
 
 # --------------------------------------------------------------------------------------------------
 # NPY / NPZ
 
 
-def _read_npy(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str, *, faces: bool = False) -> np.ndarray:
-    """Read one .npy stream after checking its header: numeric dtype, 2-D, row count within caps.
+#: Most members an NPZ upload may hold (points, faces, normals and a few more), counted from the zip's
+#: end record before anything else is read: a million empty members would cost ~1 kB each to list.
+MAX_NPZ_MEMBERS = 64
+#: Widest number read from NPY/NPZ: 8 bytes (float64, int64). float128 rows are 4x float32's for nothing.
+MAX_ITEMSIZE = 8
+#: A compressed NPZ member may inflate to at most this many times its compressed size (plus 1 MB): real
+#: points and faces compress 1-6x; a member of zeros compresses ~1000x and would cost that in time.
+MAX_NPZ_INFLATION = 32
+_NPY_CHUNK_BYTES = 1 << 20
 
-    ``size`` is the stream's byte length when known, so a truncated array is refused before reading.
+
+def _read_npy(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str, *, faces: bool = False) -> np.ndarray:
+    """Read one .npy stream after checking its header (:func:`_npy_meta`)."""
+    _npy_meta(fp, size, what, caps, file_type, faces=faces)
+    return _guarded(file_type, lambda: np.lib.format.read_array(fp, allow_pickle=False))
+
+
+def _npy_chunks(fp: Any, meta: tuple, file_type: str):
+    """The rows of a checked .npy stream, ~1 MB at a time (C order), as arrays of its own dtype."""
+    (n, cols), dtype, fortran, offset = meta
+    if fortran:  # rare: read whole, as np.load would
+        yield _guarded(file_type, lambda: np.lib.format.read_array(fp, allow_pickle=False))
+        return
+    fp.read(offset)
+    row = cols * dtype.itemsize
+    step = max(1, _NPY_CHUNK_BYTES // max(1, row))
+    for at in range(0, n, step):
+        k = min(step, n - at)
+        buf = fp.read(k * row)
+        if len(buf) != k * row:
+            raise _unparsable(file_type, "truncated array data")
+        yield np.frombuffer(buf, dtype=dtype).reshape(k, cols)
+
+
+def _npy_meta(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str, *,
+              faces: bool = False) -> tuple:
+    """Check one .npy stream's header: plain numeric dtype of at most 8 bytes, 2-D, row count within caps,
+    and (``size`` known) not truncated. Returns (shape, dtype, fortran, data offset), ``fp`` back at start.
     """
     start = fp.tell()
 
@@ -659,12 +915,15 @@ def _read_npy(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str,
             raise ValueError(f"unsupported .npy version {version}")
         offset = fp.tell() - start
         fp.seek(start)  # read_array reads the magic and header again
-        return shape, dtype, offset
+        return shape, dtype, fortran, offset
 
-    shape, dtype, offset = _guarded(file_type, header)
+    shape, dtype, fortran, offset = _guarded(file_type, header)
     if dtype.hasobject or dtype.names is not None or dtype.kind not in ("f", "i", "u"):
         # object arrays would need pickle, which is never allowed for uploads
         raise _unparsable(file_type, f"{what}: dtype {dtype} is not a plain numeric array")
+    if dtype.itemsize > MAX_ITEMSIZE:
+        raise _unparsable(file_type, f"{what}: dtype {dtype} has {dtype.itemsize}-byte numbers; at most "
+                          f"{MAX_ITEMSIZE} (float64, int64) are read")
     if len(shape) != 2:
         raise _unparsable(file_type, f"{what}: expected a 2-D array, got shape {shape}")
     n, cols = shape
@@ -685,12 +944,82 @@ def _read_npy(fp: Any, size: int | None, what: str, caps: _Caps, file_type: str,
     nbytes = n * cols * dtype.itemsize
     if size is not None and size - offset < nbytes:
         raise _unparsable(file_type, f"{what}: truncated ({size - offset} of {nbytes} data bytes)")
-    return _guarded(file_type, lambda: np.lib.format.read_array(fp, allow_pickle=False))
+    return shape, dtype, fortran, offset
 
 
 def _load_npy(data: bytes, caps: _Caps) -> tuple[np.ndarray, None, None]:
     arr = _read_npy(io.BytesIO(data), len(data), "array", caps, "npy")
     return np.asarray(arr[:, :3], dtype=np.float64), None, None
+
+
+def _open_npz(data: bytes) -> tuple[zipfile.ZipFile, set[str], str]:
+    """(archive, member names, 'points' or 'vertices'), the member count checked from the end record
+    before zipfile lists them; a missing points array is refused naming a few of the members found."""
+    end = data.rfind(b"PK\x05\x06", max(0, len(data) - 65_557))
+    if end >= 0 and len(data) >= end + 22:
+        members = int.from_bytes(data[end + 10:end + 12], "little")
+        if members > MAX_NPZ_MEMBERS:  # 0xFFFF (a zip64 count) included
+            raise _unparsable("npz", f"the archive lists {members} members; a scan has at most {MAX_NPZ_MEMBERS}")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        names = set(zf.namelist())
+    except Exception as exc:  # noqa: BLE001 - BadZipFile, struct errors, ...
+        raise _unparsable("npz", f"not a zip archive ({type(exc).__name__})") from exc
+    if len(names) > MAX_NPZ_MEMBERS:
+        zf.close()
+        raise _unparsable("npz", f"the archive holds {len(names)} members; a scan has at most {MAX_NPZ_MEMBERS}")
+    key = next((k for k in ("points", "vertices") if f"{k}.npy" in names), None)
+    if key is None:
+        zf.close()
+        shown = sorted(n.removesuffix(".npy") for n in names)
+        found = ", ".join(repr(n[:40]) for n in shown[:8]) + (f" and {len(shown) - 8} more" if len(shown) > 8
+                                                              else "")
+        raise _unparsable("npz", f"no 'points' or 'vertices' array (found: {found or 'none'})")
+    return zf, names, key
+
+
+def _npz_member(zf: zipfile.ZipFile, name: str) -> zipfile.ZipInfo:
+    info = zf.getinfo(f"{name}.npy")
+    if info.compress_type != zipfile.ZIP_STORED and info.file_size > MAX_NPZ_INFLATION * info.compress_size + 2**20:
+        raise _unparsable("npz", f"{name}: inflates {info.file_size // max(1, info.compress_size)}x; at most "
+                          f"{MAX_NPZ_INFLATION}x is read (a zip bomb?)")
+    return info
+
+
+def _check_arrays(file_type: str, caps: _Caps, points: tuple, faces: tuple | None) -> ScanInfo:
+    """Stream-check (fp, meta) of the points and, optionally, the faces of an NPY/NPZ: the points are
+    never held, whatever their width, dtype or compression ratio."""
+    check = _StreamCheck(file_type, caps)
+    for chunk in _npy_chunks(*points, file_type):
+        check.add(chunk[:, :3])
+    n = check.finish()
+    n_faces = 0
+    if faces is not None:
+        lo, hi = 0, -1
+        for chunk in _npy_chunks(*faces, file_type):
+            if len(chunk):
+                lo, hi = min(lo, int(chunk.min())), max(hi, int(chunk.max()))
+            n_faces += len(chunk)
+        if lo < 0 or hi >= n:
+            raise _unparsable(file_type, f"faces reference vertices outside 0..{n - 1}")
+    return ScanInfo(file_type, n, n_faces)
+
+
+def _check_npy(data: bytes, caps: _Caps) -> ScanInfo:
+    fp = io.BytesIO(data)
+    return _check_arrays("npy", caps, (fp, _npy_meta(fp, len(data), "array", caps, "npy")), None)
+
+
+def _check_npz(data: bytes, caps: _Caps) -> ScanInfo:
+    zf, names, key = _open_npz(data)
+    with zf:
+        def member(name: str, faces: bool = False) -> tuple:
+            info = _npz_member(zf, name)
+            fp = _guarded("npz", lambda: zf.open(info))
+            return fp, _npy_meta(fp, info.file_size, name, caps, "npz", faces=faces)
+
+        faces = member("faces", faces=True) if "faces.npy" in names else None
+        return _guarded("npz", lambda: _check_arrays("npz", caps, member(key), faces))
 
 
 def _load_npz(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -699,19 +1028,11 @@ def _load_npz(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, 
     Read through ``zipfile`` rather than ``np.load`` so each member's header is checked before its
     (possibly compressed) data is inflated: a zip bomb is refused by its declared shape.
     """
-    try:
-        zf = zipfile.ZipFile(io.BytesIO(data))
-        names = set(zf.namelist())
-    except Exception as exc:  # noqa: BLE001 - BadZipFile, struct errors, ...
-        raise _unparsable("npz", f"not a zip archive ({type(exc).__name__})") from exc
+    zf, names, key = _open_npz(data)
     with zf:
-        key = next((k for k in ("points", "vertices") if f"{k}.npy" in names), None)
-        if key is None:
-            found = ", ".join(sorted(n.removesuffix(".npy") for n in names)) or "none"
-            raise _unparsable("npz", f"no 'points' or 'vertices' array (found: {found})")
 
         def member(name: str, faces: bool = False) -> np.ndarray:
-            info = zf.getinfo(f"{name}.npy")
+            info = _npz_member(zf, name)
             with _guarded("npz", lambda: zf.open(info)) as fp:
                 return _read_npy(fp, info.file_size, name, caps, "npz", faces=faces)
 
@@ -929,6 +1250,10 @@ class ScanInfo:
     num_faces: int
 
 
+_STREAM_CHECKS: dict[str, Callable[[bytes, _Caps], "ScanInfo"]] = {"obj": _check_obj, "npy": _check_npy,
+                                                                    "npz": _check_npz}
+
+
 def check_scan_file(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> ScanInfo:
     """Validate a scan file exactly as :func:`load_scan` would (same caps, same refusals, same codes)
     and count its points and faces, as cheaply as possible: the submit-time check of the web API.
@@ -958,6 +1283,13 @@ def check_scan_file(path: str | os.PathLike, file_type: str | None = None, **cap
         info = _with_fast_ply(p, size, c, check)
         if info is not None:
             return info
+    if ft in _TEXT_TYPES or ft in _STREAM_CHECKS:
+        # read in pieces and checked as it goes: the points are never all held
+        data = p.read_bytes()
+        if not data or data.isspace():
+            raise ScanError("empty", "the upload is empty", 422)
+        c = _caps_of(caps)
+        return _check_text(data, ft, c) if ft in _TEXT_TYPES else _STREAM_CHECKS[ft](data, c)
     scan = load_scan(p, ft, **caps)
     return ScanInfo(scan.file_type, scan.num_points, scan.num_faces)
 

@@ -140,7 +140,7 @@ def test_module_does_not_import_torch_or_other_model_modules() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "['model', 'model.errors', 'model.scan_io']"
+    assert out.stdout.strip() == "['model', 'model.errors', 'model.options', 'model.scan_io']"  # options: the caps
 
 
 # --------------------------------------------------------------------------------------------------
