@@ -218,7 +218,8 @@ def run_api(url: str, pid: int, mb: float, names: list[str] | None = None) -> li
         th.join()
         extra = _proc_status(pid, "VmHWM") - base
         try:
-            code = r.json().get("error", {}).get("code") or r.json().get("status")
+            body = r.json()
+            code = (body.get("error") or {}).get("code") or body.get("status")
         except ValueError:
             code = "?"
         rows.append({"case": name, "type": ftype, "bytes": len(data), "verdict": f"{r.status_code} {code}",
