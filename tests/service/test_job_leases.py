@@ -119,6 +119,7 @@ def test_a_job_hanging_past_the_hard_time_limit_fails_with_timeout(service):
         assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "failed"
         assert worker.alive()
     assert "Hard time limit" in worker.tail(20000)
+    print(f"hung job failed with timeout {done.finished_at - job.started_at:.1f} s after it started (hard limit 5 s)")
 
 
 def test_a_worker_that_cannot_load_its_engine_takes_no_job_and_says_so(service):

@@ -33,12 +33,12 @@ def _lapse(store, job_id):
 def test_update_never_recreates_a_deleted_job(store):
     job_id = new_id()
     store.create(job_id, "register", options={}, inputs=INPUTS)
-    assert store.update(job_id, progress={"stage": "fit"}) is True
+    store.update(job_id, progress={"stage": "fit"})
     assert store.get(job_id).progress == {"stage": "fit"}
-    store.delete(job_id)
-    assert store.update(job_id, progress={"stage": "refine"}, files_deleted=True) is False
+    store.delete(job_id)  # or expired: a worker's progress write or a cancel may still be on its way
+    wrote = store.update(job_id, progress={"stage": "refine"}, files_deleted=True)
     assert not store.r.exists(store.k("job", job_id))  # no hash without an id left behind
-    assert store.get(job_id) is None
+    assert store.get(job_id) is None and wrote is False
 
 
 def test_a_corrupt_record_is_a_404_not_a_500(env, store, make_client):
