@@ -100,13 +100,14 @@ class AccessLog:
 
 async def _housekeeping(state: ServiceState, every_s: float = 30.0) -> None:
     """Jobs recorded by an API process that died before sending their message get it sent here, jobs
-    past their retention are deleted (records and files), and so are uploads a crash left half-written."""
+    past their retention are deleted (records and files), and so are uploads a crash left half-written;
+    running jobs whose run died (lapsed lease) are requeued or failed, as the workers do too."""
     from starlette.concurrency import run_in_threadpool
 
     from .jobs import expire_finished, sweep_outbox, sweep_partial_uploads
 
     while True:
-        for chore in (sweep_outbox, expire_finished, sweep_partial_uploads):
+        for chore in (sweep_outbox, expire_finished, sweep_partial_uploads, ServiceState.reap_lapsed):
             try:
                 await run_in_threadpool(chore, state)
             except Exception:  # the broker may be down; try again next round

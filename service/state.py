@@ -9,6 +9,7 @@ import redis
 from celery import Celery
 
 from jobstore import ArtifactStore, JobStore, Settings, Telemetry
+from jobstore.leases import reap
 from jobstore.queue import make_producer
 
 
@@ -36,6 +37,11 @@ class ServiceState:
         return cls(settings=settings, redis=r, store=JobStore(r, settings.key_prefix),
                    artifacts=ArtifactStore(settings.data_dir), telemetry=Telemetry(r, settings.key_prefix),
                    producer=make_producer(settings))
+
+    def reap_lapsed(self) -> dict[str, str]:
+        """Requeue or fail the running jobs whose run died (lapsed lease), as every worker does too: with
+        no worker left, their jobs still leave ``running``."""
+        return reap(self.store, self.producer, self.settings)
 
     def readiness(self) -> dict:
         """Broker reachable and a worker with the engine loaded heard from lately; cached for a few

@@ -5,6 +5,7 @@ ownership, leases and the reaper, the worker's failure marking over a Redis blip
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 import redis
@@ -138,6 +139,20 @@ def test_reapers_running_at_once_requeue_a_job_once(env, store):
     requeued = [j for r in results for j, v in r.items() if v == "requeued"]
     assert sorted(requeued) == sorted(job_ids)  # each exactly once
     assert queue_depth(store.r, settings) == len(job_ids)
+
+
+def test_the_api_reaps_too_when_no_worker_is_left(env, store, make_client):
+    job_id = new_id()
+    store.create(job_id, "register", options={}, inputs=INPUTS)
+    store.outbox_done(job_id)
+    _start(store, job_id)
+    _lapse(store, job_id)
+    with make_client():  # its housekeeping loop runs a first round at start-up
+        deadline = time.monotonic() + 10
+        while store.get(job_id).status == RUNNING and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert store.get(job_id).status == QUEUED
+    assert queue_depth(store.r, env.settings()) == 1
 
 
 def test_marking_a_job_failed_survives_a_redis_blip(env, store, monkeypatch):
