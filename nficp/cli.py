@@ -87,6 +87,23 @@ def _worker(args) -> int:
     return worker_main(concurrency=args.concurrency)
 
 
+def _view(args) -> int:
+    from viewer import write_view
+
+    result_dir = Path(args.dir)
+    scan = args.scan
+    if scan is None:  # the scan named in result.json, where it is still found from here
+        named = json.loads((result_dir / "result.json").read_text()).get("input", {}).get("file", "")
+        found = [p for p in (Path(named), result_dir / named) if named and p.is_file()]
+        if not found:
+            print(f"nficp: error: the scan {named!r} of {result_dir} is not found here: pass --scan", file=sys.stderr)
+            return 2
+        scan = found[0]
+    out = write_view(result_dir, Path(scan), Path(args.out) if args.out else None)
+    print(out)
+    return 0
+
+
 def _engine_args(p: argparse.ArgumentParser) -> None:
     # Unset options are left to the engine, which fills in model.options.DEFAULTS (shown here).
     p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
@@ -121,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     _engine_args(p)
     p.set_defaults(func=_correspond)
+
+    p = sub.add_parser("view", help="write one self-contained HTML viewer of a result folder (scan + mesh)")
+    p.add_argument("dir", help="a folder written by `nficp register`")
+    p.add_argument("--scan", default=None, help="the scan it registered (default: the file result.json names, "
+                   "if found from here or in the folder)")
+    p.add_argument("--out", default=None, help="the HTML file to write (default: DIR/view.html)")
+    p.set_defaults(func=_view)
 
     p = sub.add_parser("train", help="train the LVD16 backbone on synthetic scans (resumable)")
     p.add_argument("--out", default="runs/train")

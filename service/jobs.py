@@ -22,7 +22,7 @@ def links(job: Job) -> dict[str, str]:
     base = f"/v1/jobs/{job.id}"
     out = {"self": base, "result": f"{base}/result"}
     if job.kind == KIND_REGISTER:
-        out.update(mesh=f"{base}/mesh", correspondences=f"{base}/correspondences")
+        out.update(mesh=f"{base}/mesh", correspondences=f"{base}/correspondences", view=f"{base}/view")
     else:
         out["matches"] = f"{base}/matches"
     if job.batch_id:
