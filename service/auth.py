@@ -1,4 +1,5 @@
-"""API keys and per-key rate limiting for /v1 (a FastAPI dependency on the v1 router)."""
+"""API keys, per-key rate limiting and a limit on failed authentications per client address for /v1
+(a FastAPI dependency on the v1 routers)."""
 
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def _too_many(message: str) -> APIError:
     return APIError(429, "rate_limited", message, headers={"Retry-After": str(60 - int(time.time()) % 60)})
 
 
-def _window_counts(state, incr: list[str], get: list[str] = ()) -> list[int]:
+def _window_counts(state, incr: list[tuple[str, str]], get: list[tuple[str, str]] = ()) -> list[int]:
     """This minute's counters: ``incr`` ones counted up (by this request), ``get`` ones read, in one round
     trip. Redis down: all 0 (the route itself reports the broker; do not turn that into a 429)."""
     window = str(int(time.time() // 60))
@@ -69,17 +70,17 @@ def require_principal(request: Request) -> str:
     s = state.settings
     fail_limit = s.auth_failures_per_minute if s.api_key_list else 0
     failures = ("authfail", _address(request))
-    blocked = _too_many(f"more than {fail_limit} failed authentications per minute from this address")
+    blocked = f"more than {fail_limit} failed authentications per minute from this address"
     try:
         principal = principal_of(request)
     except APIError:
         if fail_limit and _window_counts(state, [failures])[0] > fail_limit:
-            raise blocked from None
+            raise _too_many(blocked) from None
         raise
     limit = s.rate_limit_per_minute
     counts = _window_counts(state, [("rl", principal)] if limit > 0 else [], [failures] if fail_limit else [])
     if fail_limit and counts[-1] > fail_limit:
-        raise blocked
+        raise _too_many(blocked)
     if limit > 0 and counts[0] > limit:
         raise _too_many(f"more than {limit} requests per minute")
     request.state.principal = principal
