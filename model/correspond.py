@@ -13,6 +13,23 @@ class Correspondences:
     scan_to_template: np.ndarray  # (N,) int32 body-model vertex of each scan point, -1 = clutter
     template_to_scan: np.ndarray  # (V,) int32 scan point nearest to each body-model vertex
     clutter_threshold: float  # distance beyond which a scan point is judged clutter (same units as inputs)
+    scan_confidence: np.ndarray | None = None  # (N,) float32 in [0, 1], 0 for clutter (``confidences``)
+    vertex_confidence: np.ndarray | None = None  # (V,) float32 in [0, 1] (``confidences``)
+    scan_distance: np.ndarray | None = None  # (N,) float32 distance of each scan point to its body vertex
+
+
+QUERY_CHUNK = 1 << 18  # query points per cKDTree call: bounds the temporaries on scans of millions of points
+
+
+def nearest(tree: cKDTree, points: np.ndarray, chunk: int = QUERY_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 distance, int32 index) of the nearest tree point to each of ``points`` (N, 3), queried
+    ``chunk`` points at a time into preallocated arrays (a few MB of temporaries whatever N is)."""
+    n = len(points)
+    dist, index = np.empty(n, np.float32), np.empty(n, np.int32)
+    for i in range(0, n, chunk):
+        d, j = tree.query(points[i:i + chunk], k=1, workers=-1)
+        dist[i:i + chunk], index[i:i + chunk] = d, j
+    return dist, index
 
 
 def clutter_threshold(vertices: np.ndarray, relative: float = 0.08) -> float:
@@ -26,22 +43,71 @@ def clutter_threshold(vertices: np.ndarray, relative: float = 0.08) -> float:
 
 def scan_body_correspondences(scan_points: np.ndarray, vertices: np.ndarray, threshold: float | None = None,
                               known_clutter: np.ndarray | None = None, touching: float = 0.02) -> Correspondences:
-    """scan_points (N, 3) and registered body vertices (V, 3) in one frame (metres for ``touching``).
+    """scan_points (N, 3) and registered body vertices (V, 3) in one frame (metres for ``touching`` and the
+    confidences).
 
     A scan point is clutter (-1) when it lies farther than ``threshold`` from the body, or when it was
     found to be clutter before the fit (``known_clutter`` (N,) bool: floor, detached objects) and does not
-    touch the body (within ``touching``). Body vertices match the nearest scan point that is not clutter."""
+    touch the body (within ``touching``). Body vertices match the nearest scan point that is not clutter.
+    Every query is chunked (``nearest``), so memory grows with N by a few bytes per point only."""
     threshold = clutter_threshold(vertices) if threshold is None else threshold
-    dist, nearest_vertex = cKDTree(vertices).query(scan_points, k=1, workers=-1)
+    dist, nearest_vertex = nearest(cKDTree(vertices), scan_points)
     clutter = dist > threshold
+    doubtful = np.zeros(len(scan_points), bool)  # found to be clutter before the fit, kept as it touches the body
     if known_clutter is not None:
-        clutter |= np.asarray(known_clutter, bool) & (dist > touching)
+        known = np.asarray(known_clutter, bool)
+        clutter |= known & (dist > touching)
+        doubtful = known & ~clutter
     scan_to_template = np.where(clutter, -1, nearest_vertex).astype(np.int32)
     body = np.flatnonzero(~clutter)
     if len(body) == 0:
         body = np.arange(len(scan_points))
-    _, nearest = cKDTree(scan_points[body]).query(vertices, k=1, workers=-1)
-    return Correspondences(scan_to_template, body[nearest].astype(np.int32), threshold)
+    to_body, near = cKDTree(scan_points[body]).query(vertices, k=NEIGHBOURS, workers=-1)
+    to_clutter = None
+    if clutter.any() and len(body) < len(scan_points):
+        to_clutter = cKDTree(scan_points[clutter]).query(vertices, k=NEIGHBOURS, workers=-1)[0]
+    scan_conf, vertex_conf = confidences(dist, clutter, doubtful, to_body, doubtful[body[np.minimum(
+        near, len(body) - 1)]], to_clutter)
+    return Correspondences(scan_to_template, body[near[:, 0]].astype(np.int32), threshold, scan_conf,
+                           vertex_conf, dist)
+
+
+CONFIDENCE_SIGMA = 0.02  # metres: a point or vertex this far from the other surface has confidence 0.61
+NEIGHBOURS = 8  # scan points around a body vertex that say whether it lies among the person or clutter
+DOUBTFUL = 0.5  # confidence factor of a point judged clutter before the fit but touching the body
+
+
+def confidences(scan_distance: np.ndarray, scan_clutter: np.ndarray, scan_doubtful: np.ndarray,
+                vertex_to_body: np.ndarray, body_doubtful: np.ndarray, vertex_to_clutter: np.ndarray | None,
+                sigma: float = CONFIDENCE_SIGMA) -> tuple[np.ndarray, np.ndarray]:
+    """How sure each correspondence is, in [0, 1]: ((N,) per scan point, (V,) per body-model vertex).
+
+    Inputs: per scan point its distance to the body (N,), whether it is clutter (N,) and whether it is
+    doubtful (N,: judged clutter before the fit, kept because it touches the body); per vertex the distances
+    (V, k) to its k nearest non-clutter scan points, whether each of those is doubtful (V, k), and the
+    distances (V, k) to its k nearest clutter points (None: no clutter).
+
+    Scan point: exp(-d^2 / 2 sigma^2), d its distance to the registered body; 0 for clutter, halved
+    (``DOUBTFUL``) for a doubtful point. Body vertex: exp(-d^2 / 2 sigma^2), d its distance to the nearest
+    scan point of the person, so what the scan did not see (the far side of a partial scan, holes) is low;
+    times the share of its k nearest scan points that are the person beyond doubt, so a vertex among
+    clutter (a hand in a bag, the soles on a floor) is low too."""
+    def gauss(d: np.ndarray) -> np.ndarray:
+        return np.exp(-0.5 * (np.asarray(d, np.float32) / np.float32(sigma)) ** 2)
+
+    scan_conf = gauss(scan_distance) * np.where(scan_doubtful, np.float32(DOUBTFUL), np.float32(1.0))
+    scan_conf = np.where(scan_clutter, np.float32(0.0), scan_conf).astype(np.float32)
+    to_body = np.asarray(vertex_to_body, np.float32).reshape(len(vertex_to_body), -1)
+    sure = ~np.asarray(body_doubtful, bool).reshape(to_body.shape)
+    k = to_body.shape[1]
+    if vertex_to_clutter is None:
+        person = sure.mean(1)
+    else:
+        both = np.concatenate([to_body, np.asarray(vertex_to_clutter, np.float32).reshape(to_body.shape)], 1)
+        order = np.argsort(both, axis=1, kind="stable")[:, :k]  # the k nearest of either kind
+        is_sure = np.concatenate([sure, np.zeros_like(sure)], 1)
+        person = np.take_along_axis(is_sure, order, 1).mean(1)
+    return scan_conf, (gauss(to_body[:, 0]) * person).astype(np.float32)
 
 
 def registration_quality(scan_points: np.ndarray, vertices: np.ndarray, corr: Correspondences,
@@ -53,8 +119,8 @@ def registration_quality(scan_points: np.ndarray, vertices: np.ndarray, corr: Co
     points; ``ok``: covered >= ``min_covered`` and clutter <= ``max_clutter`` (a fit with a limb on the
     torso leaves a limb's worth of scan uncovered or labelled clutter)."""
     body = corr.scan_to_template >= 0
-    pts = scan_points[body] if body.any() else scan_points
-    dist, _ = cKDTree(vertices).query(pts, k=1, workers=-1)
+    dist = corr.scan_distance if corr.scan_distance is not None else nearest(cKDTree(vertices), scan_points)[0]
+    dist = dist[body] if body.any() else dist
     covered = float((dist <= within).mean())
     clutter = float((~body).mean())
     return {"scan_within_2cm": round(covered, 4), "labelled_clutter": round(clutter, 4),
