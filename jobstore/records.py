@@ -12,6 +12,10 @@ Layout, all under ``<prefix>:``:
 - ``outbox``               sorted set: jobs whose record exists but whose message is not known to be
                            sent yet (by time); an API that died in between leaves them for a sweep
 - ``finished``             sorted set: terminal jobs by the time they ended, for the retention sweep
+- ``owner:<principal>``    sorted set: the jobs of one API key (or client address) by creation time, for
+                           ``GET /v1/jobs`` (entries of deleted jobs are removed with them)
+- ``callbacks``            sorted set: jobs with a ``callback_url`` whose callback is not delivered yet, by
+                           when to look at them next (``jobstore.callbacks``)
 
 Status changes go through Lua scripts so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
@@ -180,6 +184,7 @@ class Job:
     worker: str | None = None
     files_deleted: bool = False
     principal: str = ""  # who submitted it (a hash of their API key, or of their address without auth)
+    callback_url: str | None = None  # POSTed to, signed, once the job ends (jobstore.callbacks)
 
     @property
     def terminal(self) -> bool:
@@ -227,6 +232,7 @@ class Job:
             worker=h.get("worker") or None,
             files_deleted=h.get("files_deleted") == "1",
             principal=h.get("principal") or "",
+            callback_url=h.get("callback_url") or None,
         )
 
 
@@ -287,9 +293,13 @@ class JobStore:
                 "attempts": 0, "options": spec["options"], "inputs": spec["inputs"], "progress": {},
                 "batch_id": spec.get("batch_id"), "principal": spec.get("principal", ""),
             })
+            if spec.get("callback_url"):
+                fields["callback_url"] = spec["callback_url"]
+                pipe.zadd(self.k("callbacks"), {job_id: now})
             pipe.hset(self.k("job", job_id), mapping=fields)
             pipe.sadd(self.k("status", QUEUED), job_id)
             pipe.zadd(self.k("outbox"), {job_id: now})
+            pipe.zadd(self.k("owner", spec.get("principal", "")), {job_id: now})
             jobs.append(Job.from_hash(fields))
         pipe.execute()
         return jobs
@@ -336,14 +346,34 @@ class JobStore:
         return list(self.r.zrangebyscore(self.k("finished"), "-inf", t, start=0, num=limit))
 
     def delete(self, job_id: str) -> None:
-        status = self.status(job_id)
+        status, principal = self.r.hmget(self.k("job", job_id), ["status", "principal"])
         pipe = self.r.pipeline(transaction=True)
+        if status:
+            pipe.zrem(self.k("owner", principal or ""), job_id)
+        pipe.zrem(self.k("callbacks"), job_id)
         pipe.delete(self.k("job", job_id))
         pipe.zrem(self.k("outbox"), job_id)
         pipe.zrem(self.k("finished"), job_id)
         if status:
             pipe.srem(self.k("status", status), job_id)
         pipe.execute()
+
+    def owned(self, principal: str, limit: int, after: tuple[float, str] | None = None) -> list[tuple[str, float]]:
+        """Up to ``limit`` (job id, created_at) of ``principal``'s jobs, newest first, after the entry
+        ``after`` (the last one of the previous page). Jobs created in the same instant (a batch) are
+        ordered by id, so a page boundary among them neither repeats nor skips one."""
+        key = self.k("owner", principal)
+        if after is None:
+            return self.r.zrevrangebyscore(key, "+inf", "-inf", start=0, num=limit, withscores=True)
+        score, last = after
+        ties = self.r.zcount(key, score, score)  # the cursor's own instant: skip those up to it
+        rows = self.r.zrevrangebyscore(key, score, "-inf", start=0, num=limit + ties, withscores=True)
+        return [(m, s) for m, s in rows if s < score or m < last][:limit]
+
+    def disown(self, principal: str, *job_ids: str) -> None:
+        """Drop index entries of jobs whose records are gone (expired by a sweep that predates the index)."""
+        if job_ids:
+            self.r.zrem(self.k("owner", principal), *job_ids)
 
     def incr_attempts(self, job_id: str) -> int:
         return int(self.r.hincrby(self.k("job", job_id), "attempts", 1))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -104,6 +105,18 @@ def _view(args) -> int:
     return 0
 
 
+def _submit(args) -> int:
+    from nficp.client import Client, submit_many
+
+    options = json.loads(args.options) if args.options else None
+    with Client(args.url, args.api_key, retry_for=args.retry_for,
+                on_retry=lambda why: print(f"nficp submit: {why}", file=sys.stderr)) as client:
+        report = submit_many(client, args.scans, Path(args.out), options=options, callback_url=args.callback_url,
+                             poll_s=args.poll)
+    print(json.dumps(report, indent=2))
+    return 0 if all(r["status"] == "succeeded" for r in report.values()) else 1
+
+
 def _engine_args(p: argparse.ArgumentParser) -> None:
     # Unset options are left to the engine, which fills in model.options.DEFAULTS (shown here).
     p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
@@ -145,6 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "if found from here or in the folder)")
     p.add_argument("--out", default=None, help="the HTML file to write (default: DIR/view.html)")
     p.set_defaults(func=_view)
+
+    p = sub.add_parser("submit", help="register many scans on a running service and download every result")
+    p.add_argument("scans", nargs="+", help="scan files, folders of scans, or globs")
+    p.add_argument("--url", required=True, help="the service, e.g. http://127.0.0.1:8000")
+    p.add_argument("--api-key", default=os.environ.get("NFICP_API_KEY"), help="default: $NFICP_API_KEY")
+    p.add_argument("--out", required=True, help="each result goes to OUT/<scan name>/")
+    p.add_argument("--options", default=None, help='job options for all, JSON, e.g. \'{"refinement": "none"}\'')
+    p.add_argument("--callback-url", default=None, help="POSTed to (signed) when each job ends")
+    p.add_argument("--poll", type=float, default=2.0, help="seconds between polls")
+    p.add_argument("--retry-for", type=float, default=600.0,
+                   help="seconds to keep retrying a request while the service is unreachable (default 600)")
+    p.set_defaults(func=_submit)
 
     p = sub.add_parser("train", help="train the LVD16 backbone on synthetic scans (resumable)")
     p.add_argument("--out", default="runs/train")

@@ -19,7 +19,7 @@ from jobstore.logs import configure_logging
 
 from . import errors
 from .metrics import build_registry
-from .routes import batches, correspondences, health, jobs, view
+from .routes import batches, correspondences, health, jobs, listing, view
 from .settings import Settings, get_settings
 from .state import ServiceState
 
@@ -58,7 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.add_middleware(AccessLog, submit_hist=submit_hist)
 
-    for r in (jobs.router, view.router, batches.router, correspondences.router, health.router):
+    for r in (jobs.router, listing.router, view.router, batches.router, correspondences.router, health.router):
         app.include_router(r)
     _document_form_schemas(app)
     return app

@@ -63,6 +63,13 @@ class JobView(BaseModel):
     links: dict[str, str] = Field(default_factory=dict)
 
 
+class JobList(BaseModel):
+    jobs: list[JobView] = Field(..., description="The caller's jobs, newest first.")
+    next_cursor: str | None = Field(None, description="Pass as `cursor` for the next page; null on the last. "
+                                    "A page filtered by status may hold fewer than `limit` jobs and still "
+                                    "have a next page.")
+
+
 class BatchView(BaseModel):
     id: str
     created_at: float
