@@ -9,6 +9,7 @@ from __future__ import annotations
 import _compat_pickle
 import contextlib
 import io
+import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from smplx.utils import Struct
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_BODY_MODEL = ASSETS / "anny_smpl.npz"
+BODY_MODEL_ENV = "NFICP_BODY_MODEL"  # the service's setting (jobstore.settings.Settings.body_model)
 NUM_BODY_POSE = 69
 
 
@@ -151,6 +153,17 @@ class BodyModel(torch.nn.Module):
     @property
     def v_template(self) -> torch.Tensor:
         return self.smpl.v_template
+
+
+def body_model_path(path: str | Path | None = None) -> Path | None:
+    """The SMPL-format file results are to be given in: ``path``, else ``NFICP_BODY_MODEL``, else None (the
+    shipped model). A named file that does not exist is an error here, not at the first job."""
+    chosen = path or os.environ.get(BODY_MODEL_ENV, "").strip() or None
+    if chosen is None:
+        return None
+    if not Path(chosen).is_file():
+        raise FileNotFoundError(f"body model {chosen} not found (--body-model / {BODY_MODEL_ENV})")
+    return Path(chosen)
 
 
 def load_body_model(path: str | Path | None = None) -> BodyModel:

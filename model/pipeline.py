@@ -20,8 +20,9 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from model.body_model import BodyModel, load_body_model
-from model.checkpoint import Checkpoint, load_checkpoint
+from model.body_model import BodyModel, body_model_path, load_body_model
+from model.body_transfer import OutputModel, load_template_map
+from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from model.clutter import clutter_mask
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
@@ -49,6 +50,7 @@ class Engine:
     checkpoint: Checkpoint
     prior: PosePrior
     device: torch.device
+    output: OutputModel | None = None  # another SMPL-format model results are given in (model.body_transfer)
 
     @property
     def checkpoint_id(self) -> str:
@@ -70,12 +72,24 @@ class Engine:
 
 
 def load_engine(checkpoint: str | None = None, device: str = "auto", body_model: str | None = None) -> Engine:
-    """Load everything a registration needs, on ``device``, with torch's threads capped (``apply_thread_cap``)."""
+    """Load everything a registration needs, on ``device``, with torch's threads capped (``apply_thread_cap``).
+
+    ``body_model`` (default: ``NFICP_BODY_MODEL``, else the shipped model): an SMPL-format file. When the
+    checkpoint was trained for another model (real SMPL files and the shipped checkpoint), the engine fits
+    with the checkpoint's model and gives results in this one (``Engine.output``, ``model.body_transfer``)."""
     apply_thread_cap()
     dev = resolve_device(device)
-    bm = load_body_model(body_model).to(dev)
-    ckpt = load_checkpoint(checkpoint, body_model=bm, device=dev)
-    return Engine(body_model=bm, checkpoint=ckpt, prior=load_pose_prior().to(dev), device=dev)
+    path = body_model_path(body_model)
+    bm = load_body_model(path).to(dev)
+    prior = load_pose_prior().to(dev)
+    try:
+        return Engine(bm, load_checkpoint(checkpoint, body_model=bm, device=dev), prior, dev)
+    except CheckpointMismatch:
+        if path is None:
+            raise
+    fit_model = load_body_model().to(dev)  # the shipped model, which the shipped checkpoint was trained for
+    ckpt = load_checkpoint(checkpoint, body_model=fit_model, device=dev)
+    return Engine(fit_model, ckpt, prior, dev, OutputModel(bm, load_template_map(fit_model, bm, prior)))
 
 
 @dataclass

@@ -15,6 +15,7 @@ from pathlib import Path
 # torch-free: the job options' choices, defaults and checks, the same the API and the engine apply
 from model.options import (DEFAULTS, DEVICES, KINDS, NFICP_STEPS_MAX, REFINEMENTS, UNITS, UP_AXES, canonical,
                            canonical_up, parse_options)
+from model.mesh_formats import MESH_FORMATS  # light: trimesh is imported only to write
 
 
 def _job_options(args, *names: str) -> dict:
@@ -29,7 +30,7 @@ def _register(args) -> int:
     engine = load_engine(args.checkpoint, device=args.device, body_model=args.body_model)
     result = register_file(engine, Path(args.scan), Path(args.out), options,
                            progress=(lambda stage, frac: print(f"[{stage}] {frac:.0%}", file=sys.stderr))
-                           if args.verbose else None)
+                           if args.verbose else None, mesh_formats=args.mesh_format)
     print(json.dumps({"out": str(args.out), "timings_s": result["timings_s"], "metrics": result["metrics"]},
                      indent=2))
     return 0
@@ -117,11 +118,21 @@ def _submit(args) -> int:
     return 0 if all(r["status"] == "succeeded" for r in report.values()) else 1
 
 
+def _mesh_formats(value: str) -> tuple[str, ...]:
+    formats = tuple(f.strip().lower() for f in value.split(",") if f.strip())
+    bad = [f for f in formats if f not in MESH_FORMATS]
+    if bad or not formats:
+        raise argparse.ArgumentTypeError(f"choose from {', '.join(MESH_FORMATS)}, got {value!r}")
+    return formats
+
+
 def _engine_args(p: argparse.ArgumentParser) -> None:
     # Unset options are left to the engine, which fills in model.options.DEFAULTS (shown here).
     p.add_argument("--device", default=DEFAULTS["device"], choices=DEVICES)
     p.add_argument("--checkpoint", default=None, help="checkpoint file (default: the shipped one)")
-    p.add_argument("--body-model", default=None, help="SMPL-format .pkl/.npz (default: the shipped Anny-built model)")
+    p.add_argument("--body-model", default=None,
+                   help="SMPL-format .pkl/.npz results are given in, e.g. SMPL_NEUTRAL.pkl (default: NFICP_BODY_MODEL, "
+                        "else the shipped Anny-built model); the fit still uses the checkpoint's model")
     p.add_argument("--up", default=None, type=canonical_up, choices=UP_AXES,
                    help=f"the scan's up axis (default {DEFAULTS['up']}; a bare axis such as z means +z)")
     p.add_argument("--units", default=None, type=canonical, choices=UNITS, help=f"default {DEFAULTS['units']}")
@@ -141,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--nficp-steps", type=int, default=None,
                    help=f"NF-ICP test-time steps, 0..{NFICP_STEPS_MAX} (default {DEFAULTS['nficp_steps']})")
+    p.add_argument("--mesh-format", type=_mesh_formats, default=("ply",), metavar="ply,obj,glb",
+                   help="registered mesh formats to write, comma-separated (registered.ply is always written)")
     p.add_argument("-v", "--verbose", action="store_true")
     _engine_args(p)
     p.set_defaults(func=_register)
