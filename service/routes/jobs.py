@@ -1,7 +1,9 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
-from fastapi.responses import FileResponse
+from typing import Literal
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import FileResponse, Response
 from jobstore import new_id
 
 from ..auth import require_principal
@@ -67,10 +69,17 @@ def result(job_id: str, request: Request):
     return _file(request, job_id, "result", "application/json", "result.json")
 
 
-@router.get("/{job_id}/mesh", responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
-            summary="The registered mesh (PLY, input frame and units)")
-def mesh(job_id: str, request: Request):
-    return _file(request, job_id, "mesh", "application/octet-stream", "registered.ply")
+@router.get("/{job_id}/mesh", responses={**ERRORS, 200: {"content": {"application/octet-stream": {},
+                                                                     "model/gltf-binary": {}, "text/plain": {}}}},
+            summary="The registered mesh (PLY, OBJ or GLB; input frame and units; vertex i = body-model vertex i)")
+def mesh(job_id: str, request: Request, format: Literal["ply", "obj", "glb"] = Query("ply")):  # noqa: A002
+    if format == "ply":
+        return _file(request, job_id, "mesh", "application/octet-stream", "registered.ply")
+    from model.mesh_formats import MESH_FORMATS, convert_mesh_file  # numpy/trimesh only: no torch
+
+    blob = convert_mesh_file(artifact_file(svc(request), job_id, "mesh", caller(request)), format)
+    return Response(blob, media_type=MESH_FORMATS[format][1],
+                    headers={"Content-Disposition": f'attachment; filename="registered.{format}"'})
 
 
 @router.get("/{job_id}/correspondences",
