@@ -1,5 +1,6 @@
 """Install what you use: the default is everything, [api] and [worker] name each role's needs, and the light
-distribution packaging/api (the API alone) has no torch and the [api] list exactly."""
+distribution packaging/api (the API alone) has no torch and the [api] list exactly. That the API process
+imports no torch is tests/service/test_service_static.py's and tests/service/test_mesh_formats.py's."""
 
 import subprocess
 import sys
@@ -42,10 +43,3 @@ def test_the_api_distribution_builds_without_torch(tmp_path):
             "model/mesh_formats.py", "nficp/cli.py"} <= names
     assert not any(n.endswith(".pt") for n in names)  # no checkpoint: the API never loads the engine
 
-
-def test_the_api_process_imports_no_torch():
-    code = ("import sys, service.main, nficp.serve, model.mesh_formats\n"
-            "service.main.create_app\nprint('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
