@@ -71,6 +71,9 @@ class Settings(BaseSettings):
     # --- workers -----------------------------------------------------------------------------------
     checkpoint: str | None = Field(None, description="Engine checkpoint; default: the one in the repository.")
     device: str = Field("auto", description="Worker device: auto, cpu or cuda.")
+    body_model: str | None = Field(None, description="SMPL-format .pkl/.npz (e.g. SMPL_NEUTRAL.pkl, the path "
+                                   "as workers see it) results are given in; the fit keeps the checkpoint's "
+                                   "model (README, Body model). Read by the engine (model.body_model).")
     max_attempts: int = Field(3, ge=1, description="Runs a job may start (a worker dying mid-run uses one) before it "
                               "fails as too_many_attempts.")
     visibility_timeout: int = Field(3600, gt=0, description="Seconds before Redis re-delivers an unacked job "
