@@ -67,6 +67,17 @@ class Settings(BaseSettings):
                                        "or canceled) job's record and files are kept; then both are deleted "
                                        "and the job is 404. 0 = keep forever.")
     readiness_cache_seconds: float = Field(3.0, ge=0, description="How long /readyz reuses its last check.")
+    callback_hosts: str = Field("", description="Comma-separated hosts job callbacks (callback_url) may go to: "
+                                "names, IPs or *.example.com; empty = callbacks off (a callback_url is refused "
+                                "with 422).")
+    callback_allow_private: bool = Field(False, description="Let callbacks go to allowed hosts that resolve to "
+                                         "private, loopback or link-local addresses (refused otherwise).")
+    callback_secret: str = Field("", description="HMAC-SHA256 key that signs callbacks (X-Nficp-Signature); "
+                                 "required when NFICP_CALLBACK_HOSTS is set.")
+    callback_max_attempts: int = Field(8, ge=1, description="Tries of one callback before it is given up.")
+    callback_backoff_seconds: float = Field(5.0, gt=0, description="Wait before a callback's second try; "
+                                            "doubled after each failed try (at most an hour).")
+    callback_timeout_seconds: float = Field(10.0, gt=0, description="Timeout of one callback request.")
 
     # --- workers -----------------------------------------------------------------------------------
     checkpoint: str | None = Field(None, description="Engine checkpoint; default: the one in the repository.")
@@ -107,6 +118,8 @@ class Settings(BaseSettings):
             )
         if self.min_points > self.max_points:
             raise ValueError("min_points must not exceed max_points")
+        if self.callback_host_list and not self.callback_secret:
+            raise ValueError("NFICP_CALLBACK_HOSTS is set but NFICP_CALLBACK_SECRET is empty: callbacks must be signed")
         return self
 
     @property
@@ -120,6 +133,10 @@ class Settings(BaseSettings):
     @property
     def scan_limits(self) -> ScanLimits:
         return ScanLimits(self.max_upload_bytes, self.max_points, self.min_points)
+
+    @property
+    def callback_host_list(self) -> list[str]:
+        return [h.strip() for h in self.callback_hosts.split(",") if h.strip()]
 
     @property
     def cors_origin_list(self) -> list[str]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNNING, STATUSES, SUCCEEDED,
                       TERMINAL, Job, new_id)
+from jobstore.callbacks import CallbackRefused, check_url
 from jobstore.queue import CORRESPOND_TASK, REGISTER_TASK
 
 from .errors import APIError, not_found
@@ -177,19 +178,32 @@ def validate_files(state: ServiceState, files: list[UploadedFile]) -> list[int]:
     return points
 
 
+def checked_callback(settings, url: str | None) -> str | None:
+    """A job's ``callback_url`` if this service may call it (allowed host, public address), else 422."""
+    if url is None:
+        return None
+    try:
+        return check_url(url, settings)
+    except CallbackRefused as e:
+        raise APIError(422, e.code, e.message) from None
+
+
 def accept_register_uploads(state: ServiceState, files: list[UploadedFile], options: JobOptions, principal: str,
-                            batch_id: str | None = None, job_ids: list[str] | None = None) -> list[Job]:
-    """Check the caller's quota and the device, validate the uploaded scans, then store, record and enqueue
-    them: all the blocking work of a submit in one call, so a request leaves the event loop once."""
+                            batch_id: str | None = None, job_ids: list[str] | None = None,
+                            callback_url: str | None = None) -> list[Job]:
+    """Check the caller's quota, the device and the callback URL, validate the uploaded scans, then store,
+    record and enqueue them: all the blocking work of a submit in one call, so a request leaves the event
+    loop once."""
     check_device(state.settings, options)
+    callback_url = checked_callback(state.settings, callback_url)
     check_quota(state, principal, len(files))
     points = validate_files(state, files)
-    return create_register_jobs(state, files, points, options, principal, batch_id, job_ids)
+    return create_register_jobs(state, files, points, options, principal, batch_id, job_ids, callback_url)
 
 
 def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
                          options: JobOptions, principal: str, batch_id: str | None = None,
-                         job_ids: list[str] | None = None) -> list[Job]:
+                         job_ids: list[str] | None = None, callback_url: str | None = None) -> list[Job]:
     """Move validated uploads into their job folders, write the records, then enqueue.
 
     The record exists before the message, so a worker never receives a job it cannot find.
@@ -202,7 +216,7 @@ def create_register_jobs(state: ServiceState, files: list[UploadedFile], points:
             inputs = [{"slot": "scan", "file_type": f.file_type, "bytes": f.size, "points": n,
                        "filename": f.filename}]
             specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.sent(),
-                              inputs=inputs, batch_id=batch_id, principal=principal))
+                              inputs=inputs, batch_id=batch_id, principal=principal, callback_url=callback_url))
         jobs = state.store.create_many(specs)
         if batch_id:
             state.store.create_batch(batch_id, ids, principal=principal)

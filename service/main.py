@@ -107,7 +107,8 @@ async def _housekeeping(state: ServiceState, every_s: float = 30.0) -> None:
     from .jobs import expire_finished, sweep_outbox, sweep_partial_uploads
 
     while True:
-        for chore in (sweep_outbox, expire_finished, sweep_partial_uploads, ServiceState.reap_lapsed):
+        for chore in (sweep_outbox, expire_finished, sweep_partial_uploads, ServiceState.reap_lapsed,
+                      ServiceState.deliver_callbacks):
             try:
                 await run_in_threadpool(chore, state)
             except Exception:  # the broker may be down; try again next round

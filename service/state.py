@@ -9,6 +9,7 @@ import redis
 from celery import Celery
 
 from jobstore import ArtifactStore, JobStore, Settings, Telemetry
+from jobstore.callbacks import deliver_due
 from jobstore.leases import reap
 from jobstore.queue import make_producer
 
@@ -42,6 +43,11 @@ class ServiceState:
         """Requeue or fail the running jobs whose run died (lapsed lease), as every worker does too: with
         no worker left, their jobs still leave ``running``."""
         return reap(self.store, self.producer, self.settings)
+
+    def deliver_callbacks(self) -> dict[str, str]:
+        """Send the callbacks of jobs that ended (canceled here, failed by a reaper, or whose worker's
+        own try failed and is due again)."""
+        return deliver_due(self.store, self.settings)
 
     def readiness(self) -> dict:
         """Broker reachable and a worker with the engine loaded heard from lately; cached for a few

@@ -167,11 +167,12 @@ def build_html(inp: ViewInputs) -> str:
     )
 
 
+CONFIDENCE_KEYS = ("template_confidence", "vertex_confidence", "confidence")
+
+
 def _confidence(corr: dict, n_vertices: int) -> np.ndarray | None:
-    """Per-vertex confidence of a result, when its correspondences.npz has one (``confidence``, or any
-    array named ``*confidence*`` with one value per body-model vertex)."""
-    names = ["confidence"] + sorted(k for k in corr if "confidence" in k and k != "confidence")
-    for name in names:
+    """Per-vertex confidence of a result, when its correspondences.npz has one for this mesh's vertices."""
+    for name in CONFIDENCE_KEYS:
         a = corr.get(name)
         if a is not None and a.ndim == 1 and len(a) == n_vertices:
             return a

@@ -25,6 +25,7 @@ from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from jobstore import (CANCELED, FAILED, KIND_CORRESPONDENCE, KIND_REGISTER, RUNNING, SUCCEEDED, ArtifactStore,
                       JobStore, Telemetry)
+from jobstore import callbacks
 from jobstore.leases import lapse_messages
 from jobstore.logs import configure_logging
 from jobstore.queue import CORRESPOND_TASK, REGISTER_TASK
@@ -108,6 +109,7 @@ def _fail(s, store: JobStore, job_id: str, run: str, code: str, message: str) ->
                       budget_s=s.lease_seconds, finished_at=time.time(), error={"code": code, "message": message})
     if moved == 1:
         log.warning("job failed: %s", message, extra={"job_id": job_id, "code": code})
+        callbacks.job_ended(store, s, job_id)
 
 
 def _worker_name() -> str:
@@ -142,6 +144,7 @@ def run_job(job_id: str, kind: str) -> str:
         return "duplicate"
     if verdict == "failed":
         log.warning("job failed before its run", extra={"job_id": job_id, "code": detail})
+        callbacks.job_ended(store, s, job_id)
         return FAILED
     if verdict != "started":
         return verdict
@@ -188,6 +191,7 @@ def _execute(ctx, job, eng, token: str, kind: str, started: float, attempt: int)
             reporter.check()
             raise RunLost()
         log.info("job succeeded", extra={"job_id": job.id, "duration_ms": round((now - started) * 1000)})
+        callbacks.job_ended(store, s, job.id)
         return SUCCEEDED
     except JobCanceled:
         artifacts.delete(job.id)

@@ -24,6 +24,7 @@ BATCH_BODY = {
                 "scan": {"type": "array", "items": {"type": "string", "format": "binary"},
                          "description": "One or more scans (repeat the field); one job each."},
                 "options": {"type": "string", "description": "JSON object (JobOptions) applied to every job."},
+                "callback_url": {"type": "string", "description": "POSTed to, signed, as each job ends."},
             }}}},
     }
 }
@@ -45,10 +46,11 @@ async def submit_batch(request: Request, principal: str = Depends(require_princi
         if not form.files:
             raise APIError(400, "bad_request", "at least one multipart field 'scan' (a file) is required")
         options = parse_options(form.fields.get("options"))
-        await off_loop(state, accept_register_uploads, state, form.files, options, principal, batch_id)
+        await off_loop(state, accept_register_uploads, state, form.files, options, principal, batch_id, None,
+                       form.fields.get("callback_url"))
         return accepted(await run_in_threadpool(batch_view, state, batch_id, principal))
 
-    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options"},
+    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options", "callback_url"},
                           max_files=state.settings.max_batch_files)
     return await with_idempotency(state, request, principal, batch_id, replay, read, work)
 

@@ -26,6 +26,8 @@ UPLOAD_BODY = {
                 "scan": {"type": "string", "format": "binary",
                          "description": "PLY, OBJ, STL, OFF, XYZ/PTS/TXT, NPY or NPZ; type from the extension."},
                 "options": {"type": "string", "description": "JSON object, schema JobOptions."},
+                "callback_url": {"type": "string", "description": "POSTed to, signed, when the job ends "
+                                 "(hosts the service allows only; see docs/SERVICE.md)."},
             }}}},
     }
 }
@@ -41,10 +43,11 @@ async def submit_job(request: Request, principal: str = Depends(require_principa
         if not form.files:
             raise APIError(400, "bad_request", "the multipart field 'scan' (a file) is required")
         options = parse_options(form.fields.get("options"))
-        jobs = await off_loop(state, accept_register_uploads, state, form.files, options, principal, None, [job_id])
+        jobs = await off_loop(state, accept_register_uploads, state, form.files, options, principal, None, [job_id],
+                              form.fields.get("callback_url"))
         return accepted(view(jobs[0]))
 
-    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options"}, max_files=1)
+    read = multipart_form(state, request, file_fields={"scan"}, text_fields={"options", "callback_url"}, max_files=1)
     return await with_idempotency(state, request, principal, job_id, replay_job(state), read, work)
 
 

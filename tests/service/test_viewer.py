@@ -44,7 +44,7 @@ def synthetic_result(d: Path, *, confidence: bool = False, units_mm: bool = Fals
     trimesh.Trimesh(verts * scale, mesh.faces, process=False).export(d / "registered.ply")
     corr = {"scan_to_template": np.zeros(len(scan), np.int32), "template_to_scan": np.zeros(len(verts), np.int32)}
     if confidence:
-        corr["confidence"] = np.clip(verts[:, 1] / 1.7, 0, 1).astype(np.float32)
+        corr["template_confidence"] = np.clip(verts[:, 1] / 1.7, 0, 1).astype(np.float32)
     np.savez(d / "correspondences.npz", **corr)
     frame = {"up": "+y", "units": "mm" if units_mm else "m", "rotation": np.eye(3).tolist(),
              "unit_scale": 0.001 if units_mm else 1.0}
