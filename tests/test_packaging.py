@@ -41,5 +41,7 @@ def test_the_api_distribution_builds_without_torch(tmp_path):
     assert requires and "torch" not in _names(requires)
     assert {"service/main.py", "jobstore/settings.py", "model/options.py", "model/scan_io.py",
             "model/mesh_formats.py", "nficp/cli.py"} <= names
+    assert {"viewer/page.py", "viewer/assets/viewer.js", "viewer/assets/viewer.css", "nficp/client.py",
+            "jobstore/callbacks.py"} <= names  # GET /v1/jobs/{id}/view, nficp submit, callbacks
     assert not any(n.endswith(".pt") for n in names)  # no checkpoint: the API never loads the engine
 
