@@ -18,6 +18,7 @@ ARTIFACTS = {
     "result": ("result.json", "application/json"),
     "mesh": ("registered.ply", "application/octet-stream"),
     "correspondences": ("correspondences.npz", "application/octet-stream"),
+    "params": ("params.npz", "application/octet-stream"),
     "matches": ("matches.npz", "application/octet-stream"),
 }
 SCAN_SLOTS = ("scan", "scan_a", "scan_b")

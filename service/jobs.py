@@ -23,7 +23,8 @@ def links(job: Job) -> dict[str, str]:
     base = f"/v1/jobs/{job.id}"
     out = {"self": base, "result": f"{base}/result"}
     if job.kind == KIND_REGISTER:
-        out.update(mesh=f"{base}/mesh", correspondences=f"{base}/correspondences", view=f"{base}/view")
+        out.update(mesh=f"{base}/mesh", correspondences=f"{base}/correspondences", params=f"{base}/params",
+                   view=f"{base}/view")
     else:
         out["matches"] = f"{base}/matches"
     if job.batch_id:
@@ -305,7 +306,7 @@ def cancel(state: ServiceState, job_id: str, principal: str | None = None) -> Jo
 
 def artifact_file(state: ServiceState, job_id: str, name: str, principal: str | None = None) -> Path:
     job = get_job(state, job_id, principal)
-    if name in ("mesh", "correspondences") and job.kind != KIND_REGISTER:
+    if name in ("mesh", "correspondences", "params") and job.kind != KIND_REGISTER:
         raise APIError(404, "not_found", f"a {job.kind} job has no {name}")
     if name == "matches" and job.kind != KIND_CORRESPONDENCE:
         raise APIError(404, "not_found", "only a correspondence job has matches")

@@ -92,6 +92,12 @@ def correspondences(job_id: str, request: Request):
     return _file(request, job_id, "correspondences", "application/octet-stream", "correspondences.npz")
 
 
+@router.get("/{job_id}/params", responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
+            summary="params.npz: body-model parameters smplx loads directly, the 24 joints, the frame")
+def params(job_id: str, request: Request):
+    return _file(request, job_id, "params", "application/octet-stream", "params.npz")
+
+
 @router.get("/{job_id}/matches", responses={**ERRORS, 200: {"content": {"application/octet-stream": {}}}},
             summary="a_to_b and b_to_a of a correspondence job (npz)")
 def matches(job_id: str, request: Request):

@@ -92,6 +92,9 @@ def test_register_submit_poll_fetch_every_artifact(live):
     assert corr["template_to_scan"].dtype == np.int32 and len(corr["template_to_scan"]) == len(m.vertices)
     assert corr["scan_to_template"].max() < len(m.vertices)
 
+    params = npz(live.client.get(done["links"]["params"]))  # the worker's params.npz reaches the job folder
+    assert params["body_pose"].shape == (1, 69) and params["joints"].shape[-2:] == (24, 3)
+
     metrics = live.client.get("/metrics").text
     assert 'nficp_stage_duration_seconds_count{stage="nficp"}' in metrics
     assert 'nficp_jobs{status="succeeded"}' in metrics
