@@ -113,7 +113,9 @@ class RegistrationOptions:
     part_sigma: tuple[float, float] = (0.1, 0.03)
     label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
-    retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try the next orientation too
+    retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
+    max_retries: int = 1  # orientations tried that way at most
+    retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -253,6 +255,16 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
                                 iters=60, lbfgs_iters=0, global_iters=20, shape_solves=(0.5,))
         out.append((float(info["data"]), float(yaw)))
     return sorted(out)
+
+
+def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float = np.pi / 2) -> float | None:
+    """The first of the ``ranked`` yaws (radians, best first) at least ``separation`` from every ``tried``
+    one (on the circle), or None."""
+    for yaw in ranked:
+        gaps = [abs((yaw - t + np.pi) % (2 * np.pi) - np.pi) for t in tried]
+        if min(gaps, default=np.inf) >= separation - 1e-6:
+            return yaw
+    return None
 
 
 def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: RegistrationOptions) -> TemplateEstimate:
@@ -463,15 +475,24 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     work_metric = norm.normalized_to_metres(pts_norm)
     progress("fit", 0.40)
     outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings)
-    if outcome.coverage < opts.retry_coverage and len(orients) > len(estimates):
-        # A poor fit is often a wrong orientation: try the next one the screening ranked, keep the better.
+    tried = [est.yaw for est in estimates]
+    retries = []
+    while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
+        # A poor fit is often a wrong orientation (the screening can rank a yaw and its neighbour first, and
+        # the person's back as their front): try the best-ranked yaw far from every one tried, keep the better.
+        yaw = next_distinct_yaw([y for _, y in orients], tried, opts.retry_separation)
+        if yaw is None:
+            break
         progress("retry", 0.70)
-        extra = stage_estimate(engine, pts_norm, orients[len(estimates)][1], opts)
-        retry = stage_fit_and_refine(engine, [extra], norm, work_metric, opts, timings)
-        metrics["retry"] = {"yaw": extra.yaw, "coverage": round(retry.coverage, 4),
-                            "first_coverage": round(outcome.coverage, 4)}
+        tried.append(yaw)
+        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts)], norm, work_metric,
+                                     opts, timings)
+        retries.append({"yaw": round(yaw, 3), "coverage": round(retry.coverage, 4),
+                        "surface_distance_m": round(retry.surface_distance, 5)})
         if retry.surface_distance < outcome.surface_distance:
             outcome = retry
+    if retries:
+        metrics["retries"] = retries
     metrics.update(outcome.info)
     params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
     verts_metric = body_vertices(engine, params)

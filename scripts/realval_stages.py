@@ -2,6 +2,7 @@
 
     NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py [--realval ../shared/realval] [--variant clean]
         [--shapes 8,11] [--options '{"screen_yaws": 4}'] [--checkpoint PATH] [--json OUT]
+        [--keep runs/rv/clean]   # each shape's scan and registration, for scripts/plot_registrations.py
 
 The scans are made exactly as ``score.py`` makes them (same seed, same order, its own ``make_scan``), and
 registered by ``register_scan`` with the given options. Every ordered pair is scored as ``score.py`` does
@@ -87,6 +88,7 @@ def main() -> int:
     ap.add_argument("--options", default="{}", help="registration options, JSON")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--keep", default=None, help="write each shape's scan and registration to DIR/NAME.npz")
     a = ap.parse_args()
     realval = Path(a.realval)
     scorer = load_scorer(realval)
@@ -125,6 +127,11 @@ def main() -> int:
         if len(pts) > len(idx):
             row["clutter_labelled_pct"] = round(float((s2t[len(idx):] < 0).mean() * 100), 1)
         rows.append(row)
+        if a.keep:
+            Path(a.keep).mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(Path(a.keep) / f"{k}.npz", scan=pts, vertices=reg.vertices,
+                                fitted=reg.fitted_vertices, template_points=reg.template_points,
+                                scan_to_template=s2t, metrics=json.dumps(reg.metrics, default=str))
         print(json.dumps(row), flush=True)
     ks = list(shapes)
     summary = {"variant": a.variant, "shapes": len(ks), "checkpoint_id": engine.checkpoint_id,

@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
-from model.pipeline import RegistrationOptions, TemplateEstimate, body_vertices, stage_fit_and_refine
+from model.pipeline import (RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
+                            stage_fit_and_refine)
 from model.scan_io import normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan
 
@@ -76,3 +77,13 @@ def test_an_a_pose_body_whose_hands_were_voted_onto_the_chest_is_fitted_with_its
     assert guarded < 0.04, (guarded, out.info)
     assert out.info["refine_start"] != "fit"
 
+
+
+def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
+    # realval shape 21: the screening ranked pi and 5 pi / 4 first, both the person's back; the retry must
+    # not spend itself on the neighbour of the first choice.
+    ranked = [np.pi, 1.25 * np.pi, 0.0, 0.75 * np.pi]
+    assert next_distinct_yaw(ranked, [np.pi]) == 0.0
+    assert next_distinct_yaw(ranked, [np.pi, 0.0]) is None  # nothing left a quarter turn from both
+    assert next_distinct_yaw(ranked, [np.pi], separation=np.pi / 8) == 1.25 * np.pi
+    assert next_distinct_yaw([0.1], [2 * np.pi - 0.1], separation=0.5) is None  # distance wraps around
