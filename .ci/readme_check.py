@@ -2,11 +2,13 @@
 
 1. A fresh venv built by the README's first command, word for word (no dev extras), then the rest of that
    command: ``nficp register examples/scan.ply --out ...`` and its three files.
-2. From that venv, the README's other commands: ``--help`` of every command, ``correspond``, a one-step
-   ``train`` (and its resume), ``evaluate`` on one scan, ``build-body-model`` into a temp file.
+2. From that venv, the README's other commands: ``--help`` of every command in its table, ``view`` of
+   that result, ``correspond``, a one-step ``train`` (and its resume), ``evaluate`` on one scan,
+   ``build-body-model`` into a temp file.
 3. ``nficp serve`` from that venv with nothing configured (no NFICP_*/REDIS_URL: embedded Redis, the
    default data dir inside a temp working directory, a free port), then the README's curl commands:
-   submit examples/scan.ply, poll until it succeeds, download the mesh (a PLY), result and correspondences.
+   submit examples/scan.ply, poll until it succeeds, download the mesh (a PLY), result and correspondences;
+   then ``nficp submit`` (the batch client) of the same scan against it, to a downloaded result.
    The server is always stopped (SIGTERM, then SIGKILL to its process group) and must leave nothing running.
 
 Exits non-zero, saying which step failed and with the tail of its log, on any failure.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -32,6 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
 SETUP = "python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 && .venv/bin/pip install -e ."
 REGISTER = ".venv/bin/nficp register examples/scan.ply --out out/"
+# the README's commands this check runs for real (beyond --help)
+RUN = {"register", "correspond", "serve", "worker", "view", "submit", "train", "evaluate", "build-body-model"}
 JOB_WAIT_S = 600  # a registration takes ~30-60 s on an idle 2-core CPU, minutes on a busy one
 READY_WAIT_S = 300
 
@@ -120,14 +125,21 @@ def commands(venv: Path, work: Path, log: Path, quick: bool) -> None:
     nficp = f"{venv}/bin/nficp"
     step("the README's commands from that install")
     sh(f"{nficp} --help", log)
-    for cmd in ("register", "correspond", "serve", "worker", "train", "evaluate", "build-body-model"):
-        if f"nficp {cmd}" not in README:
-            raise Failed(f"README no longer lists `nficp {cmd}`: update .ci/readme_check.py")
+    listed = re.findall(r"^\| `nficp ([a-z-]+)", README, re.M)  # the README's table of commands
+    for cmd in listed:
         sh(f"{nficp} {cmd} --help", log)
+    if set(listed) - RUN:
+        print(f"readme-check:   only --help for {sorted(set(listed) - RUN)}: add a run to .ci/readme_check.py")
+    if RUN - set(listed):
+        raise Failed(f"README no longer lists {sorted(RUN - set(listed))}: update .ci/readme_check.py")
     env = clean_env()
     out = work / "out"
     sh(REGISTER.replace(".venv/bin/nficp", nficp).replace("out/", str(out)), log, env=env)
     check_register_outputs(out)
+    sh(f"{nficp} view {out} --scan examples/scan.ply --out {work / 'view.html'}", log, env=env)
+    page = (work / "view.html").read_text()
+    if "<html" not in page.lower() or len(page) < 10_000:
+        raise Failed(f"nficp view wrote no page: {page[:300]!r}")
     if quick:
         return
     sh(f"{nficp} correspond examples/scan.ply examples/scan.ply --out {work / 'match'}", log, env=env)
@@ -197,6 +209,10 @@ def serve(venv: Path, work: Path, log: Path) -> None:
         if code != 200:
             raise Failed(f"GET /v1/jobs/{job_id}/correspondences answered {code}")
         check_npz(work / "corr.npz", {"scan_to_template", "template_to_scan"})
+        # the README's batch client against the same server
+        sh(f"{venv}/bin/nficp submit {scan} --url {url} --out {work / 'submitted'} "
+           f"--options '{{\"refinement\": \"none\"}}' --retry-for 60", log, env=clean_env(), timeout=JOB_WAIT_S)
+        check_register_outputs(work / "submitted" / "scan")
     finally:
         proc.send_signal(signal.SIGTERM)  # serve alone: it must stop its worker and its Redis itself
         try:
