@@ -113,6 +113,7 @@ class RegistrationOptions:
     part_sigma: tuple[float, float] = (0.1, 0.03)
     label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
+    free_restarts: bool = True  # each arm restart also gets the coarse pass without part labels
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
@@ -310,7 +311,7 @@ def refinement_points(work_metric: np.ndarray, labels: np.ndarray | None, opts: 
 
 
 def stage_part_refine(engine: Engine, params: BodyParams, target: torch.Tensor, labels: np.ndarray | None,
-                      opts: RegistrationOptions) -> tuple[BodyParams, dict]:
+                      opts: RegistrationOptions, use_labels: bool = True) -> tuple[BodyParams, dict]:
     """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``):
     it moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
     (``PartMatcher``). A no-op without labels or with refinement ``none``.
@@ -323,6 +324,8 @@ def stage_part_refine(engine: Engine, params: BodyParams, target: torch.Tensor, 
     trusted = engine.trusted_segments
     scan_labels = np.where(np.isin(labels, trusted), labels, -1)
     vertex_labels = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
+    if not use_labels:  # the same coarse pass, nearest neighbours anywhere
+        scan_labels = vertex_labels = None
     return refine_chamfer(engine.body_model, params, target.to(engine.device), KINDS[opts.kind], engine.prior,
                           iters=opts.part_refine_iters, sigma=tuple(opts.part_sigma), scan_labels=scan_labels,
                           vertex_labels=vertex_labels, vertex_stride=3, max_scan_points=3000)
@@ -406,21 +409,26 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                                       if opts.arm_restarts else [])
         tried = []
         for start_name, start in starts:
-            params, info = stage_part_refine(engine, start, target, labels, opts)
-            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
-            tried.append((score, start_name, params, info))
-        score, start_name, params, part_info = min(tried, key=lambda t: t[0])
-        params, displacements, ref_info = stage_refine(engine, params, target, opts)
-        ref_info["parts"] = part_info
+            for free in (False, True) if opts.free_restarts and start_name != "fit" else (False,):
+                params, info = stage_part_refine(engine, start, target, labels, opts, use_labels=not free)
+                score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
+                tried.append((score, start_name + ("_free" if free else ""), params, info))
+        by_start = {t[1]: round(t[0], 5) for t in tried}
+        # The label-free passes minimise the very distance that ranks them, so they would always outrank the
+        # part-constrained ones: the best of each family gets the full refinement and the final body decides.
+        families = [[t for t in tried if t[1].endswith("_free") == free] for free in (False, True)]
+        for _, start_name, params, part_info in [min(f, key=lambda t: t[0]) for f in families if f]:
+            params, displacements, ref_info = stage_refine(engine, params, target, opts)
+            ref_info["parts"] = part_info
+            verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
+            score, coverage = surface_fit(verts, work_metric, opts.kind)
+            scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
+                           "by_start": by_start})
+            if best is None or score < best[0]:
+                best = (score, FitOutcome(fitted, params, displacements, template_metric,
+                                          {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),
+                                           "refine": _json_safe(ref_info)}, score, coverage))
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
-        verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
-        score, coverage = surface_fit(verts, work_metric, opts.kind)
-        scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
-                       "by_start": {t[1]: round(t[0], 5) for t in tried}})
-        if best is None or score < best[0]:
-            best = (score, FitOutcome(fitted, params, displacements, template_metric,
-                                      {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),
-                                       "refine": _json_safe(ref_info)}, score, coverage))
     best[1].info["hypotheses"] = scores
     return best[1]
 

@@ -16,9 +16,9 @@ from model.synthetic import ScanOptions, SyntheticBody, make_scan
 ARM_CHAIN = (18, 19, 20, 21, 22, 23)  # elbows, wrists, hands
 
 
-def _a_pose_body(engine) -> tuple[BodyParams, SyntheticBody]:
+def _a_pose_body(engine, abduction: float = 0.35) -> tuple[BodyParams, SyntheticBody]:
     pose = torch.zeros(1, 69)
-    pose[0, 15 * 3 + 2], pose[0, 16 * 3 + 2] = 0.35, -0.35  # arms a little above the rest A pose, away from the torso
+    pose[0, 15 * 3 + 2], pose[0, 16 * 3 + 2] = abduction, -abduction  # 0.35: a little above the rest A pose
     params = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([[0.0, 0.6, 0.0]]),
                         transl=torch.tensor([[0.1, 0.0, -0.2]]), scale=torch.ones(1, 1))
     verts = body_vertices(engine, params)
@@ -77,6 +77,37 @@ def test_an_a_pose_body_whose_hands_were_voted_onto_the_chest_is_fitted_with_its
     assert guarded < 0.04, (guarded, out.info)
     assert out.info["refine_start"] != "fit"
 
+
+
+def test_with_wrong_part_labels_the_label_free_restarts_compete_and_the_scan_chooses(engine):
+    # realval shape 28 (arms held out, the body leaning): the field's part labels are wrong there and every
+    # part-constrained start ends worse than a label-free one. Here the labels are shuffled outright (on this
+    # clean synthetic body the plain Chamfer still recovers from either family; what is checked is that both
+    # compete and the final surface decides).
+    truth_params, body = _a_pose_body(engine, abduction=0.9)
+    scan = make_scan(body, ScanOptions(num_points=6000, noise=0.002), np.random.default_rng(4))
+    pts, norm = normalize(scan.points)
+    tpl = engine.checkpoint.template
+    arms = _arm_vertices(engine)
+    folded = posed_vertices(engine.body_model, _folded(truth_params)).numpy()[tpl.indices]
+    true_labels = np.argmin(np.linalg.norm(body.vertices[tpl.indices][None] - scan.points[:, None], axis=2), axis=1)
+    est = TemplateEstimate(points=norm.apply(folded), weights=None, yaw=0.0, losses=[0.0],
+                           point_labels=np.random.default_rng(5).permutation(true_labels),
+                           point_offsets=np.zeros(len(pts)))
+
+    def arm_error(opts):
+        out = stage_fit_and_refine(engine, [est], norm, norm.normalized_to_metres(pts), opts, {})
+        v = body_vertices(engine, out.params)
+        return float(np.linalg.norm(v[arms] - body.vertices[arms], axis=1).mean()), out
+
+    error, out = arm_error(RegistrationOptions(free_restarts=True))
+    assert error < 0.03, (error, out.info)
+    # the best part-constrained start and the best label-free one were both fully refined; the final
+    # surface distance chose between them
+    finals = {h["start"]: h["surface_distance_m"] for h in out.info["hypotheses"]}
+    assert len(finals) == 2 and sum(name.endswith("_free") for name in finals) == 1, finals
+    assert out.info["refine_start"] == min(finals, key=finals.get)
+    assert {"arms_at_rest_free", "arms_down_free", "arms_out_free"} <= set(out.info["hypotheses"][0]["by_start"])
 
 
 def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
