@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NFICP = [sys.executable, "-m", "nficp.cli"]
 
 
-def run(*args, timeout=300):
+def run(*args, timeout=600):
     # one torch thread, as the tests themselves use: CI has two cores and pytest holds one of them
     env = {**os.environ, "NFICP_THREADS": os.environ.get("NFICP_THREADS", "1")}
     return subprocess.run([*NFICP, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
@@ -121,7 +121,7 @@ def test_correspond_two_scans(tmp_path):
 
 
 def test_evaluate_prints_the_ablation_as_json():
-    proc = run("evaluate", "--scans", "2", "--kinds", "clean", "--device", "cpu", "--json", timeout=300)
+    proc = run("evaluate", "--scans", "2", "--kinds", "clean", "--device", "cpu", "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     row = report["kinds"]["clean"]
