@@ -314,18 +314,19 @@ def stage_part_refine(engine: Engine, params: BodyParams, target: torch.Tensor, 
                       opts: RegistrationOptions, use_labels: bool = True) -> tuple[BodyParams, dict]:
     """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``):
     it moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
-    (``PartMatcher``). A no-op without labels or with refinement ``none``.
+    (``PartMatcher``). A no-op without labels or with refinement ``none``. ``use_labels=False`` runs the same
+    coarse pass with nearest neighbours anywhere (the label-free restarts of ``stage_fit_and_refine``).
 
     The hands' labels are not used here (``engine.trusted_segments``): a hand is smaller than two voxels of
     the network's grid, and on real people the field confidently labels chest points as hands (realval); the
     forearms place the arm and the hands follow it, then the plain Chamfer settles them."""
     if labels is None or opts.part_refine_iters <= 0 or opts.refinement == "none":
         return params, {}
-    trusted = engine.trusted_segments
-    scan_labels = np.where(np.isin(labels, trusted), labels, -1)
-    vertex_labels = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
-    if not use_labels:  # the same coarse pass, nearest neighbours anywhere
-        scan_labels = vertex_labels = None
+    scan_labels = vertex_labels = None  # use_labels False: the same coarse pass, nearest neighbours anywhere
+    if use_labels:
+        trusted = engine.trusted_segments
+        scan_labels = np.where(np.isin(labels, trusted), labels, -1)
+        vertex_labels = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
     return refine_chamfer(engine.body_model, params, target.to(engine.device), KINDS[opts.kind], engine.prior,
                           iters=opts.part_refine_iters, sigma=tuple(opts.part_sigma), scan_labels=scan_labels,
                           vertex_labels=vertex_labels, vertex_stride=3, max_scan_points=3000)
