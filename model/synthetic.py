@@ -153,13 +153,26 @@ class SyntheticBody:
     faces: np.ndarray  # (F, 3)
 
 
-def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: str = "train") -> list[SyntheticBody]:
-    """Posed bodies standing on their feet, with a random yaw."""
+def tilted_orient(yaw: float, tilt: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector of a yaw about +Y applied after a tilt (rotation vector (tx, 0, tz), about the
+    horizontal axes of the body's own frame): a person leaning or a scanner not levelled."""
+    from scipy.spatial.transform import Rotation
+    return (Rotation.from_rotvec([0.0, yaw, 0.0]) * Rotation.from_rotvec(tilt)).as_rotvec()
+
+
+def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: str = "train",
+                tilt_sd: float = 0.0) -> list[SyntheticBody]:
+    """Posed bodies standing on their feet, with a random yaw; with ``tilt_sd`` > 0 (radians), each body is
+    also tilted about the horizontal axes by a Gaussian angle of that sd (no random draw when 0, so the
+    held-out sets stay the same)."""
     betas = sample_betas(n, rng, split)
     poses = sample_poses(n, rng)
     yaws = rng.uniform(-np.pi, np.pi, size=n)
     orient = np.zeros((n, 3))
     orient[:, 1] = yaws
+    if tilt_sd > 0:
+        tilts = rng.normal(0.0, tilt_sd, (n, 2))
+        orient = np.stack([tilted_orient(yaws[i], np.array([tilts[i, 0], 0.0, tilts[i, 1]])) for i in range(n)])
     with torch.no_grad():
         out = body_model(torch.as_tensor(betas), torch.as_tensor(poses, dtype=torch.float32),
                          torch.as_tensor(orient, dtype=torch.float32))
@@ -175,8 +188,9 @@ def warp_body(body: SyntheticBody, rng: np.random.Generator, proportions: float 
     Per-axis scales of the body's own frame (log-normal, sd ``proportions``: wider, slimmer, deeper), then a
     smooth displacement field, a sum of ``bumps`` Gaussian blobs (radius 8-25 cm) each moving the surface by a
     random vector (sd ``amplitude`` metres). The field moves the body, so the template targets follow it."""
+    from scipy.spatial.transform import Rotation
     v = body.vertices.astype(np.float64)
-    yaw = yaw_matrix(float(body.global_orient[1]))
+    yaw = Rotation.from_rotvec(body.global_orient).as_matrix()  # the body's own frame (yaw, and any tilt)
     centre = v.mean(0)
     local = (v - centre) @ yaw  # into the body's own frame (facing +Z)
     local = local * np.exp(rng.normal(0.0, proportions, 3))
@@ -196,6 +210,7 @@ class ScanOptions:
     clutter: float = 0.0  # fraction of extra clutter points (floor patch and blobs)
     cloth: float = 0.0  # metres, amplitude of smooth outward offsets
     holes: int = 0  # spherical holes (radius 3-10 cm) cut out of the surface, as real scanners leave
+    density: float = 0.0  # sd of the log sampling density over the body (0: area-uniform), like mesh vertices
 
 
 @dataclass
@@ -208,7 +223,14 @@ def make_scan(body: SyntheticBody, opts: ScanOptions, rng: np.random.Generator) 
     """Points on the body's surface (face-area uniform) with the chosen corruptions."""
     mesh = trimesh.Trimesh(body.vertices, body.faces, process=False)
     count = opts.num_points * (3 if opts.partial else 1)
+    if opts.density > 0:
+        count *= 3
     pts, face_idx = trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2**31)))
+    if opts.density > 0:
+        # Real meshes are denser in some places than others (faces, hands, scanner overlap): keep a third
+        # of the points, with a smoothly varying log density of sd ``density``.
+        keep = rng.choice(count, count // 3, replace=False, p=_density_weights(pts, opts.density, rng))
+        pts, face_idx = pts[keep], face_idx[keep]
     normals = mesh.face_normals[face_idx]
     tri = body.faces[face_idx]
     nearest = tri[np.arange(len(tri)), np.argmin(
@@ -245,6 +267,18 @@ def make_scan(body: SyntheticBody, opts: ScanOptions, rng: np.random.Generator) 
     return SyntheticScan(pts[order].astype(np.float32), nearest[order].astype(np.int64))
 
 
+def _density_weights(pts: np.ndarray, sd: float, rng: np.random.Generator, blobs: int = 6) -> np.ndarray:
+    """(N,) sampling probabilities exp(f) / sum, f a smooth field of ``blobs`` Gaussian blobs (radius
+    10-40 cm) scaled to standard deviation ``sd`` over the points."""
+    centres = pts[rng.integers(len(pts), size=blobs)]
+    radius = rng.uniform(0.10, 0.40, blobs)
+    field = (np.exp(-((pts[:, None] - centres[None]) ** 2).sum(-1) / (2 * radius ** 2))
+             * rng.standard_normal(blobs)).sum(1)
+    field = sd * (field - field.mean()) / (field.std() + 1e-9)
+    w = np.exp(field - field.max())
+    return w / w.sum()
+
+
 def random_scan_options(rng: np.random.Generator) -> ScanOptions:
     """The corruption mix used in training: mostly clean full scans, some partial, cluttered, clothed."""
     r = rng.random()
@@ -255,4 +289,5 @@ def random_scan_options(rng: np.random.Generator) -> ScanOptions:
         clutter=float(rng.uniform(0.05, 0.2)) if 0.75 < r < 0.87 else 0.0,
         cloth=float(rng.uniform(0.01, 0.03)) if r > 0.87 else 0.0,
         holes=int(rng.integers(0, 5)) if rng.random() < 0.4 else 0,
+        density=float(rng.uniform(0.3, 1.0)) if rng.random() < 0.4 else 0.0,
     )

@@ -27,6 +27,9 @@ from model.synthetic import make_bodies, make_scan, random_scan_options, warp_bo
 from model.template import Template, build_template
 
 
+TILT_SD = 0.12  # radians (about 7 degrees): real people lean and real scanners are not levelled
+
+
 @dataclass
 class Example:
     grid: np.ndarray  # (C, G, G, G)
@@ -123,7 +126,7 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
             frac = max(frac, (time.time() - started) / (time.time() - started + deadline - time.time()))
         for group in opt.param_groups:
             group["lr"] = lr * (0.1 + 0.45 * (1 + np.cos(np.pi * min(frac, 1.0))))
-        bodies = [warp_body(b, rng) for b in make_bodies(body_model, batch, rng, split="train")]
+        bodies = [warp_body(b, rng) for b in make_bodies(body_model, batch, rng, split="train", tilt_sd=TILT_SD)]
         examples = [make_example(b, template, cfg, rng, num_queries=num_queries) for b in bodies]
         loss = offset_loss(net, *batch_tensors(examples, dev))
         opt.zero_grad(set_to_none=True)

@@ -76,3 +76,29 @@ def test_scans_with_holes_lose_surface_but_keep_their_truth(body_model, rng):
     assert len(holed.points) < len(full.points)
     d = np.linalg.norm(holed.points - body.vertices[holed.vertex_of_point], axis=1)
     assert np.median(d) < 0.02
+
+
+def test_uneven_density_scans_vary_in_spacing_and_keep_their_truth(body_model, rng):
+    from scipy.spatial import cKDTree
+
+    body = make_bodies(body_model, 1, rng)[0]
+    spread = {}
+    for density in (0.0, 1.0):
+        scan = make_scan(body, ScanOptions(num_points=5000, noise=0.0, density=density), np.random.default_rng(2))
+        assert len(scan.points) == 5000
+        d = np.linalg.norm(scan.points - body.vertices[scan.vertex_of_point], axis=1)
+        assert np.median(d) < 0.02
+        knn = cKDTree(scan.points).query(scan.points, k=10)[0][:, -1]
+        spread[density] = np.percentile(knn, 90) / np.percentile(knn, 10)
+    assert spread[1.0] > 1.3 * spread[0.0]  # some regions much denser than others
+
+
+def test_tilted_bodies_lean_by_about_the_asked_angle_and_zero_tilt_draws_nothing(body_model):
+    up = []
+    for body in make_bodies(body_model, 16, np.random.default_rng(3), tilt_sd=0.3):
+        r = __import__("scipy.spatial.transform", fromlist=["Rotation"]).Rotation.from_rotvec(body.global_orient)
+        up.append(np.degrees(np.arccos(r.apply([0.0, 1.0, 0.0])[1])))
+    assert 5 < np.median(up) < 40  # sd 0.3 rad = 17 degrees per axis
+    a = make_bodies(body_model, 2, np.random.default_rng(4))
+    b = make_bodies(body_model, 2, np.random.default_rng(4), tilt_sd=0.0)
+    assert np.allclose(a[0].vertices, b[0].vertices) and np.allclose(a[1].global_orient, b[1].global_orient)
