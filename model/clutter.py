@@ -18,15 +18,22 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from model.grid import nearest_labels
+
 
 def floor_mask(points: np.ndarray, tol: float = 0.015, max_tilt_deg: float = 15.0, min_extent: float = 0.8,
-               min_share: float = 0.03, min_fill: float = 0.4, iters: int = 500, seed: int = 0) -> np.ndarray:
-    """(N,) True for points (N, 3) on (or below) a floor plane; all False when there is none."""
-    pts = np.asarray(points, np.float64)
-    n = len(pts)
+               min_share: float = 0.03, min_fill: float = 0.4, iters: int = 500, seed: int = 0,
+               max_points: int = 200_000) -> np.ndarray:
+    """(N,) True for points (N, 3) on (or below) a floor plane; all False when there is none.
+
+    The plane is found and judged on an even subsample of at most ``max_points`` (shares, extents and fill
+    hardly change), then every point is tested against it: one pass over a scan of millions."""
+    everything = np.asarray(points, np.float64)
+    n = len(everything)
     none = np.zeros(n, bool)
     if n < 50:
         return none
+    pts = everything[::max(1, -(-n // max_points))]
     rng = np.random.default_rng(seed)
     low = pts[pts[:, 1] <= np.quantile(pts[:, 1], 0.3)]  # a floor lies under the person
     low = low[rng.permutation(len(low))[:4000]]
@@ -49,7 +56,7 @@ def floor_mask(points: np.ndarray, tol: float = 0.015, max_tilt_deg: float = 15.
         normal, a = candidates[i]
         height = (pts - a) @ normal
         if _is_floor(pts, height, normal, tol, min_extent, min_share, min_fill):
-            return height <= tol
+            return height <= tol if len(pts) == n else (everything - a) @ normal <= tol
     return none
 
 
@@ -79,7 +86,8 @@ def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0
     """(N,) True for points (N, 3) in connected pieces (points closer than ``link`` metres are linked) that
     hold fewer than ``keep_ratio`` of the largest piece's points and lie more than ``min_gap`` metres from it
     (a partial view breaks a body into nearby pieces: those stay). The scan is linked on a subsample of at
-    most ``max_points``; every point takes the piece of its nearest subsample point."""
+    most ``max_points``; every point takes the side (clutter or not) of its nearest subsample point
+    (``model.grid.nearest_labels``: a query only for the points near where the side changes)."""
     pts = np.asarray(points, np.float64)
     n = len(pts)
     if n < 10:
@@ -99,8 +107,7 @@ def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0
     sub_clutter = small[labels]
     if step == 1:
         return sub_clutter
-    _, nearest = cKDTree(sub).query(pts)
-    return sub_clutter[nearest]
+    return nearest_labels(sub, sub_clutter, pts, cell=link)
 
 
 def clutter_mask(points: np.ndarray) -> np.ndarray:

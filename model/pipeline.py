@@ -169,9 +169,9 @@ def stage_working_points(points: np.ndarray, faces: np.ndarray | None = None, ma
         mesh = trimesh.Trimesh(pts, faces, process=False)
         if mesh.area > 0:
             pts = np.concatenate([trimesh.sample.sample_surface(mesh, 3 * max_points, seed=seed)[0], pts])
-    cells = np.floor(pts / voxel).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
-    pts = pts[np.sort(first)]
+    from model.grid import first_in_cell  # = np.unique(cells, axis=0): 5-7 s on 3M points, this 0.1 s
+
+    pts = pts[first_in_cell(np.floor(pts / voxel).astype(np.int64))]
     if len(pts) > max_points:
         pts = pts[np.sort(rng.choice(len(pts), max_points, replace=False))]
     return pts
