@@ -125,6 +125,15 @@ def payload(job) -> dict:
         "checkpoint_id": job.checkpoint_id, "batch_id": job.batch_id, "url": f"/v1/jobs/{job.id}"}}
 
 
+def delivery(job) -> dict | None:
+    """What the job view says of a job's callback (``service.schemas.CallbackDelivery``); None without one.
+    ``pending``: not tried yet (the job has not ended, or its first try is due)."""
+    if not job.callback_url:
+        return None
+    return {"status": job.callback_status or "pending", "attempts": job.callback_attempts,
+            "last_error": job.callback_error, "delivered_at": job.callback_delivered_at}
+
+
 def _key(store: JobStore, *parts: str) -> str:
     return store.k("callbacks", *parts)
 
@@ -144,11 +153,11 @@ def _deliver(store: JobStore, settings, job_id: str, http) -> str:
         if job.status not in TERMINAL:
             store.r.zadd(_key(store), {job_id: time.time() + RECHECK_S})
             return "skip"
-        attempt = int(store.r.hget(store.k("job", job_id), "callback_attempts") or 0) + 1
+        attempt = job.callback_attempts + 1
         outcome, why = _post(settings, job, http)
         if outcome == "delivered":
             store.update(job_id, callback_status="delivered", callback_attempts=attempt,
-                         callback_delivered_at=time.time())
+                         callback_delivered_at=time.time(), callback_error=None)
             store.r.zrem(_key(store), job_id)
             log.info("callback delivered", extra={"job_id": job_id, "attempt": attempt})
             return "delivered"

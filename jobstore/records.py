@@ -185,6 +185,11 @@ class Job:
     files_deleted: bool = False
     principal: str = ""  # who submitted it (a hash of their API key, or of their address without auth)
     callback_url: str | None = None  # POSTed to, signed, once the job ends (jobstore.callbacks)
+    # its delivery, written by jobstore.callbacks: status delivered | retrying | failed (None: not tried yet)
+    callback_status: str | None = None
+    callback_attempts: int = 0
+    callback_error: str | None = None
+    callback_delivered_at: float | None = None
 
     @property
     def terminal(self) -> bool:
@@ -233,6 +238,10 @@ class Job:
             files_deleted=h.get("files_deleted") == "1",
             principal=h.get("principal") or "",
             callback_url=h.get("callback_url") or None,
+            callback_status=h.get("callback_status") or None,
+            callback_attempts=int(h.get("callback_attempts") or 0),
+            callback_error=h.get("callback_error") or None,
+            callback_delivered_at=f("callback_delivered_at"),
         )
 
 

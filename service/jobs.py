@@ -8,7 +8,7 @@ from pathlib import Path
 
 from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNNING, STATUSES, SUCCEEDED,
                       TERMINAL, Job, new_id)
-from jobstore.callbacks import CallbackRefused, check_url
+from jobstore.callbacks import CallbackRefused, check_url, delivery
 from jobstore.queue import CORRESPOND_TASK, REGISTER_TASK
 
 from .errors import APIError, not_found
@@ -38,7 +38,7 @@ def view(job: Job) -> JobView:
         started_at=job.started_at, finished_at=job.finished_at, attempts=job.attempts, options=job.options,
         inputs=job.inputs, progress=job.progress or {}, error=job.error, timings=job.timings,
         batch_id=job.batch_id, checkpoint_id=job.checkpoint_id, files_deleted=job.files_deleted,
-        links=links(job),
+        callback=delivery(job), links=links(job),
     )
 
 

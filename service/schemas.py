@@ -43,6 +43,16 @@ class InputInfo(BaseModel):
     source_job: str | None = Field(None, description="For a correspondence from finished jobs.")
 
 
+class CallbackDelivery(BaseModel):
+    status: Literal["pending", "retrying", "delivered", "failed"] = Field(
+        ..., description="pending: not tried yet; retrying: a try failed, another is scheduled (backoff); "
+        "delivered: the receiver answered 2xx; failed: given up (NFICP_CALLBACK_MAX_ATTEMPTS tries, or the "
+        "host is no longer allowed).")
+    attempts: int = Field(0, description="Tries made so far.")
+    last_error: str | None = Field(None, description="Why the last try failed, e.g. `HTTP 503`, `ConnectError`.")
+    delivered_at: float | None = Field(None, description="When the receiver acknowledged it (Unix seconds).")
+
+
 class JobView(BaseModel):
     id: str
     kind: JobKind
@@ -60,6 +70,8 @@ class JobView(BaseModel):
     batch_id: str | None = None
     checkpoint_id: str | None = None
     files_deleted: bool = False
+    callback: CallbackDelivery | None = Field(None, description="The completion callback's delivery, for a "
+                                              "job submitted with `callback_url`; null otherwise.")
     links: dict[str, str] = Field(default_factory=dict)
 
 

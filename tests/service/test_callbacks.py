@@ -151,3 +151,42 @@ def test_a_callback_arrives_once_signed_and_a_failed_try_is_retried(env, receive
         check_signed(req, job2, "canceled")
     assert js.r.hget(js.k("job", job2), "callback_status") == "delivered"
     assert js.r.hget(js.k("job", job2), "callback_attempts") == "2"
+
+
+def test_the_job_view_shows_the_callbacks_delivery(receiver, make_client):
+    """pending until tried, retrying with the attempts and the last error after a failed try, delivered
+    with its time after a 2xx, failed once the tries are used up; null for a job without a callback."""
+    c = make_client(callback_hosts="127.0.0.1", callback_secret=SECRET, callback_allow_private=True,
+                    callback_backoff_seconds=0.2, callback_max_attempts=2)
+    store, settings = c.app.state.svc.store, c.app.state.svc.settings
+
+    def callback_of(job_id):
+        r = c.get(f"/v1/jobs/{job_id}")
+        assert r.status_code == 200, r.text
+        listed = [j for j in c.get("/v1/jobs").json()["jobs"] if j["id"] == job_id]
+        assert listed and listed[0]["callback"] == r.json()["callback"]   # the listing says the same
+        return r.json()["callback"]
+
+    plain = c.post("/v1/jobs", files={"scan": ("s.ply", ply_bytes(blob_points(500)))}).json()["id"]
+    assert callback_of(plain) is None
+    receiver.fail_first = 1
+    job = _post(c, receiver.url).json()["id"]
+    assert callback_of(job) == {"status": "pending", "attempts": 0, "last_error": None, "delivered_at": None}
+    assert c.delete(f"/v1/jobs/{job}").json()["callback"]["status"] == "pending"
+    assert deliver_due(store, settings) == {job: "retry"}
+    assert callback_of(job) == {"status": "retrying", "attempts": 1, "last_error": "HTTP 503",
+                                "delivered_at": None}
+    time.sleep(0.3)
+    before = time.time()
+    assert deliver_due(store, settings) == {job: "delivered"}
+    cb = callback_of(job)
+    assert cb["status"] == "delivered" and cb["attempts"] == 2 and cb["last_error"] is None
+    assert before <= cb["delivered_at"] <= time.time() and len(receiver.requests) == 2
+
+    receiver.fail_first = 10                                                # the receiver keeps failing
+    lost = _post(c, receiver.url).json()["id"]
+    c.delete(f"/v1/jobs/{lost}")
+    assert deliver_due(store, settings) == {lost: "retry"}
+    time.sleep(0.3)
+    assert deliver_due(store, settings) == {lost: "gave_up"}
+    assert callback_of(lost) == {"status": "failed", "attempts": 2, "last_error": "HTTP 503", "delivered_at": None}
