@@ -45,6 +45,13 @@ class ArtifactStore:
     def artifact_path(self, job_id: str, name: str) -> Path:
         return self.job_dir(job_id) / ARTIFACTS[name][0]
 
+    def page_path(self, job_id: str, version: str) -> Path:
+        """The viewer page of a finished job as built by viewer ``version`` (``viewer.page.page_version``),
+        kept by the API after its first request (deleted with the job's other files)."""
+        if not version.isalnum():
+            raise ValueError("bad page version")
+        return self.job_dir(job_id) / f"view-{version}.html"
+
     def work_dir(self, job_id: str, token: str) -> Path:
         """A private folder for one run; its files are moved into the job folder only when it succeeds,
         so a reader never sees half an artifact set."""

@@ -13,6 +13,8 @@ are in millimetres whatever the scan's units.
 from __future__ import annotations
 
 import base64
+import functools
+import hashlib
 import html
 import json
 import math
@@ -26,6 +28,16 @@ MAX_SCAN_POINTS_SHOWN = 60_000  # a subsample (even stride) of bigger scans is d
 MIN_DISTANCE_SCALE_MM = 5.0
 CSP = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:; "
        "base-uri 'none'; form-action 'none'")
+
+
+@functools.lru_cache(maxsize=1)
+def page_version() -> str:
+    """12 hex digits of SHA-256 over this module and its assets: what a page was built with (the API
+    caches a job's page under it, so a changed viewer builds pages afresh)."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    for f in sorted(ASSETS.iterdir()):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
 
 
 @dataclass

@@ -190,7 +190,7 @@ def test_nficp_view_writes_one_self_contained_file(tmp_path):
     assert r.returncode == 2 and "--scan" in r.stderr
 
 
-def test_the_view_route_follows_the_job_rules(env, make_client, tmp_path):
+def test_the_view_route_follows_the_job_rules(env, make_client, tmp_path, monkeypatch):
     client = make_client(api_keys="key-a,key-b")
     a, b = {"X-API-Key": "key-a"}, {"X-API-Key": "key-b"}
     d = synthetic_result(tmp_path / "res", confidence=True)
@@ -212,12 +212,29 @@ def test_the_view_route_follows_the_job_rules(env, make_client, tmp_path):
     assert "default-src 'none'" in r.headers["content-security-policy"]
     assert '"by":"confidence"' in r.text and "person.ply" in r.text
     assert client.get(job["links"]["view"], headers=b).status_code == 404
+    # built once: kept in the job's folder, and the next request reads it back without building it
+    import service.result_page as result_page
+    from viewer.page import page_version
+
+    kept = jd / f"view-{page_version()}.html"
+    assert kept.read_text(encoding="utf-8") == r.text
+    assert sorted(p.name for p in jd.iterdir() if p.name.startswith((".view", "view"))) == [kept.name]
+    builds = []
+    monkeypatch.setattr(result_page, "render_result", lambda *a, **kw: builds.append(a) or "rebuilt")
+    again = client.get(job["links"]["view"], headers=a)
+    assert again.status_code == 200 and again.text == r.text and builds == []
+    assert again.headers["content-security-policy"] == r.headers["content-security-policy"]
+    assert client.get(job["links"]["view"], headers=b).status_code == 404   # the rules still come first
+    kept.unlink()                                                           # gone: built again
+    assert client.get(job["links"]["view"], headers=a).text == "rebuilt" and len(builds) == 1
+    kept.write_text(r.text, encoding="utf-8")
     if CHROMIUM:
         page = tmp_path / "job.html"
-        page.write_text(r.text)
+        page.write_text(again.text)
         img, dom = load_page(page, tmp_path, "#scan=0")
         assert 'data-status="drawn"' in dom
         drawn, on_palette = mesh_pixels(img)
         assert len(drawn) > 10000 and on_palette > 0.9, (len(drawn), on_palette)
     client.delete(f"/v1/jobs/{job['id']}", headers=a)
     assert error_of(client.get(job["links"]["view"], headers=a))["code"] == "gone"
+    assert not kept.exists()
