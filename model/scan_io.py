@@ -29,9 +29,6 @@ from typing import Any, Callable
 import numpy as np
 import trimesh
 from trimesh.exchange import off as _tm_off
-from trimesh.exchange import ply as _tm_ply
-from trimesh.exchange import stl as _tm_stl
-from trimesh.resolvers import Resolver
 
 from model.errors import ScanError
 from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical_up
@@ -166,28 +163,6 @@ class _Caps:
 
 # --------------------------------------------------------------------------------------------------
 # shared helpers
-
-
-class _RefusingResolver(Resolver):
-    """A trimesh resolver that refuses every lookup: uploads never make us open another file."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:  # noqa: D401 - trimesh's ABC wants it
-        pass
-
-    def get(self, key: str) -> bytes:
-        raise OSError(f"refusing to resolve referenced asset {key!r} from an uploaded scan")
-
-    def write(self, name: str, data: Any) -> None:
-        raise OSError("refusing to write assets")
-
-    def namespaced(self, namespace: str) -> "_RefusingResolver":
-        return self
-
-    def keys(self) -> list[str]:
-        return []
-
-
-_REFUSE = _RefusingResolver()
 
 
 def _unparsable(file_type: str, why: str) -> ScanError:
@@ -373,6 +348,8 @@ def _ply_header(data: Any) -> tuple[str, list[_PlyElement], int]:
         elif tok[0] == "element" and len(tok) == 3:
             if not _is_int_token(tok[2]):
                 raise _unparsable("ply", f"bad element count {tok[2]!r}")
+            if any(e.name == tok[1] for e in elements):
+                raise _unparsable("ply", f"element {tok[1][:40]!r} declared twice")
             elements.append(_PlyElement(tok[1], int(tok[2])))
         elif tok[0] == "property" and elements:
             if len(tok) == 5 and tok[1] == "list":
@@ -406,6 +383,8 @@ def _check_ply_header(data: Any, caps: _Caps, parsed: tuple | None = None) -> tu
     names = {p[0] for p in vertex.props}
     if not {"x", "y", "z"} <= names:
         raise _unparsable("ply", "vertex element lacks x, y, z properties")
+    if any(p[0] in ("x", "y", "z") and p[1] is None for p in vertex.props):
+        raise _unparsable("ply", "vertex x, y, z must be numbers, not lists")
     n_faces = by_name["face"].count if "face" in by_name else 0
     if vertex.count > caps.max_points:
         raise _too_many_points(vertex.count, caps.max_points, "vertices (declared in the PLY header)")
@@ -524,7 +503,10 @@ def _fast_ply_views(data: Any, layout: _PlyLayout) -> tuple[np.ndarray, np.ndarr
         xyz = np.column_stack([v["x"], v["y"], v["z"]])
     faces = None
     if layout.face_dtype is not None:
-        faces = np.frombuffer(data, dtype=layout.face_dtype, count=layout.n_faces, offset=layout.face_offset)["v"]
+        rows = np.frombuffer(data, dtype=layout.face_dtype, count=layout.n_faces, offset=layout.face_offset)
+        if not (rows["n"] == 3).all():
+            raise _list_lengths_differ("face")
+        faces = rows["v"]
     return xyz, faces, v
 
 
@@ -542,11 +524,10 @@ def _fast_ply_arrays(data: Any, layout: _PlyLayout) -> tuple[np.ndarray, np.ndar
 _NON_BLANK = re.compile(rb"\S")
 
 
-def _ascii_ply_declared(data: bytes, parsed: tuple) -> bytes:
-    """An ASCII PLY cut after the rows its header declares; anything but blanks after them is refused.
-
-    trimesh turns every line of the body into an array before it looks at the counts: 120 declared
-    vertices followed by millions of junk lines cost ~60x the upload. Counting line ends costs nothing."""
+def _ascii_ply_declared(data: bytes, parsed: tuple) -> int:
+    """Where an ASCII PLY's body ends: after the rows its header declares; anything but blanks after them
+    is refused. 120 declared vertices followed by millions of junk lines are refused by counting line
+    ends, before a line is split (trimesh's reader made an array of every line: ~60x the upload)."""
     _, elements, body_start = parsed
     need, pos = sum(e.count for e in elements), body_start
     window = 1 << 20
@@ -562,68 +543,278 @@ def _ascii_ply_declared(data: bytes, parsed: tuple) -> bytes:
         need = 0
     if need == 0 and _NON_BLANK.search(data, pos):
         raise _unparsable("ply", "data after the rows the header declares")
-    return data[:pos] if need == 0 else data
+    return pos if need == 0 else len(data)
 
 
-def _ascii_ply_vertices(data: bytes, parsed: tuple) -> tuple[np.ndarray, None, np.ndarray | None] | None:
-    """An ASCII PLY of one ``vertex`` element of scalar properties, read in windows of text with numpy:
-    the numbers trimesh would give (each column cast to its declared type), at ~1x the text's size
-    instead of trimesh's ~18x. None for anything else (faces, lists, odd rows): trimesh reads it."""
+def _list_lengths_differ(element: str) -> ScanError:
+    return _unparsable("ply", f"the lists of element {element[:40]!r} differ in length: a binary PLY is read "
+                       "with the length of its first row")
+
+
+def _binary_ply_rows(data: Any, parsed: tuple) -> dict[str, np.ndarray | None]:
+    """Every element of a binary PLY (either byte order) as a structured numpy view of ``data`` (``bytes``
+    or a memory map): no parser, no copy. A list property has the length of its first row in every row
+    (trimesh's rule too), checked on all rows; the elements must fill the body exactly. Each count is
+    checked against the bytes left before anything is made, so no header can make this allocate more than
+    a view. An element whose rows hold no bytes maps to None."""
+    fmt, elements, at = parsed
+    order = "<" if fmt == "binary_little_endian" else ">"
+    out: dict[str, np.ndarray | None] = {}
+    for e in elements:
+        fields: list[tuple] = []
+        lists, prefix = [], 0
+        for (name, size, csize, isize), (t, item) in zip(e.props, e.types):
+            if item is None:
+                fields.append((name, order + _PLY_NUMPY_TYPES[t]))
+                prefix += size
+                continue
+            ctype, k = order + _PLY_NUMPY_TYPES[t], 0
+            if e.count:
+                if at + prefix + csize > len(data):
+                    raise _unparsable("ply", f"truncated in element {e.name[:40]!r}")
+                k = int(np.frombuffer(data, dtype=ctype, count=1, offset=at + prefix)[0])
+                if k < 0 or k * isize > len(data):
+                    raise _unparsable("ply", f"a list of element {e.name[:40]!r} declares {k} items")
+            fields += [(name + " count", ctype), (name, order + _PLY_NUMPY_TYPES[item], (k,))]
+            lists.append(name)
+            prefix += csize + k * isize
+        dtype = _guarded("ply", lambda: np.dtype(fields))  # a property named twice: unparsable
+        need = e.count * dtype.itemsize
+        if len(data) - at < need:
+            raise _unparsable("ply", f"truncated: element {e.name[:40]!r} needs {need} bytes, "
+                              f"{len(data) - at} are left")
+        rows = None
+        if e.count and dtype.itemsize:
+            rows = np.frombuffer(data, dtype=dtype, count=e.count, offset=at)
+            for name in lists:
+                if not (rows[name + " count"] == rows[name + " count"][0]).all():
+                    raise _list_lengths_differ(e.name)
+        out[e.name] = rows
+        at += need
+    if at != len(data):
+        raise _unparsable("ply", f"{len(data) - at} bytes after the elements the header declares")
+    return out
+
+
+def _face_index_property(face: _PlyElement) -> str:
+    """The list property of a ``face`` element that holds its vertex indices."""
+    lists = [p[0] for p in face.props if p[1] is None]
+    for name in ("vertex_indices", "vertex_index"):
+        if name in lists:
+            return name
+    if len(lists) == 1:
+        return lists[0]
+    raise _unparsable("ply", "the face element has no vertex_indices list")
+
+
+def _polygon_shape(file_type: str, poly: np.ndarray) -> None:
+    """(F, k) polygon corners must be integers, at least 3 a polygon (before they become triangles)."""
+    if poly.dtype.kind not in ("i", "u"):
+        raise _unparsable(file_type, f"faces have shape {poly.shape} / dtype {poly.dtype}")
+    if len(poly) and poly.shape[1] < 3:
+        raise _unparsable(file_type, f"faces with {poly.shape[1]} corners")
+
+
+def _polygon_check(file_type: str, poly: np.ndarray, n: int, caps: _Caps) -> int:
+    """What :func:`_check_faces` would say of ``_triangles(poly)``, without making them: (F, k) integer
+    polygon corners indexing ``n`` points. Returns the triangle count."""
+    _polygon_shape(file_type, poly)
+    n_tri = len(poly) * max(0, poly.shape[1] - 2)
+    if n_tri > caps.max_faces:
+        raise _too_many_points(n_tri, caps.max_faces, "faces")
+    if len(poly) and (poly.min() < 0 or poly.max() >= n):
+        raise _unparsable(file_type, f"faces reference vertices outside 0..{n - 1}")
+    return n_tri
+
+
+def _fan(flat: np.ndarray, starts: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Triangles (m, 3) of polygons whose ``corners[r]`` indices start at ``flat[starts[r]]``, fanned from
+    each polygon's first corner (a quad a b c d gives a b c and a c d), polygon by polygon in order."""
+    per = corners - 2
+    row = np.repeat(np.arange(len(corners)), per)
+    t = np.arange(len(row)) - np.repeat(np.cumsum(per) - per, per) + 1
+    base = starts[row]
+    return np.stack([flat[base], flat[base + t], flat[base + t + 1]], axis=1)
+
+
+def _triangles(poly: np.ndarray) -> np.ndarray:
+    """(F, k) polygon corners -> (F * (k - 2), 3) int64 triangles (k = 3: the same rows)."""
+    f, k = poly.shape
+    if k == 3:
+        return np.array(poly, dtype=np.int64)
+    return _fan(np.asarray(poly, dtype=np.int64).reshape(-1), np.arange(f) * k, np.full(f, k))
+
+
+def _binary_ply_views(data: Any, parsed: tuple) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(N, 3) positions, (F, k) polygon corners or None, and the vertex records of a binary PLY: views of
+    ``data`` where the layout allows (see :func:`_binary_ply_rows`)."""
+    from numpy.lib.recfunctions import structured_to_unstructured
+
+    rows = _binary_ply_rows(data, parsed)
+    v = rows["vertex"]
+    xyz = structured_to_unstructured(v[["x", "y", "z"]], copy=False)  # a view for three like fields
+    poly = None
+    elements = {e.name: e for e in parsed[1]}
+    if rows.get("face") is not None:
+        poly = rows["face"][_face_index_property(elements["face"])]
+    return xyz, poly, v
+
+
+def _binary_ply_arrays(data: Any, parsed: tuple) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """What ``_load_ply`` returns for any binary PLY; every array is a copy (``data`` may be closed)."""
+    xyz, poly, v = _binary_ply_views(data, parsed)
+    pts = np.array(xyz, dtype=np.float64)
+    faces = None
+    if poly is not None and len(poly):
+        _polygon_shape("ply", poly)
+        faces = _triangles(poly)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(v.dtype.names) and all(v.dtype[c].shape == () for c in ("nx", "ny", "nz")):
+        normals = np.column_stack([v["nx"], v["ny"], v["nz"]]).astype(np.float64)
+    return pts, faces, normals
+
+
+def _ascii_rows(lines: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows of numbers as (all numbers in order, index of each row's first number, numbers per row).
+    numpy's C parser when every row has as many numbers; row by row otherwise (mixed polygons)."""
+    try:
+        arr = np.loadtxt(lines, dtype=np.float64, comments=None, ndmin=2)
+        if len(arr) == len(lines):  # loadtxt skips blank lines: then go row by row
+            m, c = arr.shape
+            return arr.reshape(-1), np.arange(m) * c, np.full(m, c)
+    except ValueError:
+        pass
+    toks = [line.split() for line in lines]
+    lengths = np.fromiter(map(len, toks), dtype=np.int64, count=len(toks))
+    flat = np.array([t for row in toks for t in row], dtype=np.float64)
+    return flat, np.cumsum(lengths) - lengths, lengths
+
+
+def _ascii_element(e: _PlyElement, lines: list[str]) -> dict[str, Any]:
+    """The properties of ``lines`` (rows of element ``e``): a scalar property's values, a list property's
+    (index of its first item in the numbers, item counts) with the numbers under ``""``."""
+    flat, pos, lengths = _guarded("ply", lambda: _ascii_rows(lines))
+    end = pos + lengths
+    out: dict[str, Any] = {"": flat}
+    for (name, *_), (_, item) in zip(e.props, e.types):
+        if (pos >= end).any():
+            raise _unparsable("ply", f"a row of element {e.name[:40]!r} has too few numbers")
+        if item is None:
+            out[name] = flat[pos]
+            pos = pos + 1
+        else:
+            k = flat[pos]
+            if (k < 0).any() or (k != np.floor(k)).any():
+                raise _unparsable("ply", f"a list of element {e.name[:40]!r} has a bad item count")
+            k = k.astype(np.int64)
+            out[name] = (pos + 1, k)
+            pos = pos + 1 + k
+    if (pos != end).any():
+        raise _unparsable("ply", f"a row of element {e.name[:40]!r} does not match its properties")
+    return out
+
+
+def _ascii_ply_chunks(data: bytes, parsed: tuple, caps: _Caps):
+    """An ASCII PLY whose header was checked, read in windows of text: yields ("vertex", (k, 3) float64
+    points, (k, 3) normals or None) and ("face", (m, 3) int64 triangles) as rows come. Each element takes the
+    rows its header declares, in order; elements other than vertex and face are skipped unread. Numbers are
+    cast to their declared type (float32 for ``float``), as trimesh does; polygons are fanned; face indices
+    are checked against the declared vertex count, and the triangle cap as they come. Never more than a
+    window's worth of text is split."""
     _, elements, body_start = parsed
-    if len(elements) != 1 or elements[0].name != "vertex" or any(t[1] is not None for t in elements[0].types):
-        return None
-    vertex = elements[0]
-    names = [p[0] for p in vertex.props]
-    if len(set(names)) != len(names):
-        return None
-    want = [names.index(c) for c in ("x", "y", "z")]
-    if {"nx", "ny", "nz"} <= set(names):
-        want += [names.index(c) for c in ("nx", "ny", "nz")]
-    types = [np.dtype(_PLY_NUMPY_TYPES[vertex.types[i][0]]) for i in want]
-    parts = []
-    for window in _text_windows(data, "ply", body_start):
-        try:
-            rows = np.loadtxt(window, dtype=np.float64, comments=None, ndmin=2)
-        except ValueError:
-            return None
-        if rows.shape != (len(window), len(names)):
-            return None  # blank lines, ragged rows...: trimesh says what it makes of them
-        parts.append(np.column_stack([rows[:, i].astype(t).astype(np.float64) for i, t in zip(want, types)]))
-    cols = np.concatenate(parts) if parts else np.empty((0, len(want)))
-    if len(cols) != vertex.count:
-        return None
-    return np.ascontiguousarray(cols[:, :3]), None, (cols[:, 3:6] if cols.shape[1] == 6 else None)
+    stop = _ascii_ply_declared(data, parsed)
+    by_name = {e.name: e for e in elements}
+    vertex, face = by_name["vertex"], by_name.get("face")
+    index = _face_index_property(face) if face is not None and face.count else None
+    vtypes = {p[0]: np.dtype(_PLY_NUMPY_TYPES[t]) for p, (t, item) in zip(vertex.props, vertex.types)
+              if item is None}  # the scalar properties (x, y, z are: see _check_ply_header)
+    with_normals = {"nx", "ny", "nz"} <= set(vtypes)
+    plan = [e for e in elements if e.count]
+    at, left, n_tri = 0, (plan[0].count if plan else 0), 0
+
+    def col(fields: dict, name: str) -> np.ndarray:
+        return fields[name].astype(vtypes[name]).astype(np.float64)
+
+    for window in _text_windows(data, "ply", body_start, stop):
+        i = 0
+        while i < len(window):
+            if at == len(plan):
+                if any(line.strip() for line in window[i:]):
+                    raise _unparsable("ply", "data after the rows the header declares")
+                break
+            e = plan[at]
+            take = window[i:i + left]
+            i, left = i + len(take), left - len(take)
+            if e is vertex:
+                f = _ascii_element(e, take)
+                pts = np.column_stack([col(f, c) for c in "xyz"])
+                yield "vertex", pts, (np.column_stack([col(f, c) for c in ("nx", "ny", "nz")])
+                                      if with_normals else None)
+            elif e is face:
+                f = _ascii_element(e, take)
+                starts, corners = f[index]
+                if (corners < 3).any():
+                    raise _unparsable("ply", f"a face with {int(corners.min())} corners")
+                n_tri += int((corners - 2).sum())
+                if n_tri > caps.max_faces:
+                    raise _too_many_points(n_tri, caps.max_faces, "faces (or more)")
+                tris = _fan(f[""], starts, corners)
+                if len(tris) and (tris.min() < 0 or tris.max() >= vertex.count):
+                    raise _unparsable("ply", f"faces reference vertices outside 0..{vertex.count - 1}")
+                if (tris != np.floor(tris)).any():
+                    raise _unparsable("ply", "a face index is not an integer")
+                yield "face", tris.astype(np.int64), None
+            if left == 0:
+                at += 1
+                left = plan[at].count if at < len(plan) else 0
+    if at < len(plan):
+        raise _unparsable("ply", f"truncated: element {plan[at].name[:40]!r} lacks {left} rows")
 
 
-def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+def _load_ascii_ply(data: bytes, parsed: tuple, caps: _Caps):
+    pts, normals, faces = [], [], []
+    for what, a, b in _ascii_ply_chunks(data, parsed, caps):
+        if what == "vertex":
+            pts.append(a)
+            normals.append(b)
+        else:
+            faces.append(a)
+    n = None if any(x is None for x in normals) or not normals else np.concatenate(normals)
+    return np.concatenate(pts), (np.concatenate(faces) if faces else None), n
+
+
+def _checked_ply_header(data: Any, caps: _Caps) -> tuple:
+    """``_ply_header(data)``, checked against the caps and the body's size; a PLY of no vertices is empty."""
     parsed = _ply_header(data)
     n_vertices, _ = _check_ply_header(data, caps, parsed)
     if n_vertices == 0:
         raise ScanError("empty", "the PLY file holds no vertices", 422)
+    return parsed
+
+
+def _check_ascii_ply(data: bytes, caps: _Caps) -> "ScanInfo":
+    parsed = _checked_ply_header(data, caps)
+    check = _StreamCheck("ply", caps)
+    for what, a, _ in _ascii_ply_chunks(data, parsed, caps):
+        if what == "vertex":
+            check.add(a)
+        else:
+            check.faces += len(a)
+    return ScanInfo("ply", check.finish(), check.faces)
+
+
+def _load_ply(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Any PLY, by our own readers (never trimesh's, whose ASCII reader builds an array per line): the plain
+    binary little-endian layout by the fast path, any other binary one by :func:`_binary_ply_arrays`,
+    ASCII by :func:`_ascii_ply_chunks`. Counts are checked against the caps and the bytes first."""
+    parsed = _checked_ply_header(data, caps)
+    if parsed[0] == "ascii":
+        return _load_ascii_ply(data, parsed, caps)
     if FAST_PLY:
         layout = _guarded("ply", lambda: _fast_ply_layout(data, parsed))
         if layout is not None:
             return _guarded("ply", lambda: _fast_ply_arrays(data, layout))
-    if parsed[0] == "ascii":
-        data = _ascii_ply_declared(data, parsed)
-        if FAST_PLY:
-            arrays = _ascii_ply_vertices(data, parsed)
-            if arrays is not None:
-                return arrays
-    # fix_texture=False: re-indexing vertices by UV would break the file's vertex order;
-    # skip_materials + a refusing resolver: a TextureFile comment must never open a file.
-    kw = _guarded(
-        "ply",
-        lambda: _tm_ply.load_ply(io.BytesIO(data), resolver=_REFUSE, fix_texture=False, skip_materials=True),
-    )
-    if "vertices" not in kw:
-        raise _unparsable("ply", "no vertex data")
-    pts = np.asarray(kw["vertices"], dtype=np.float64)
-    if len(pts) != n_vertices:
-        raise _unparsable("ply", f"header declares {n_vertices} vertices, body holds {len(pts)}")
-    faces = kw.get("faces")
-    normals = kw.get("vertex_normals")
-    return pts, faces, normals
+    return _guarded("ply", lambda: _binary_ply_arrays(data, parsed))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -728,19 +919,87 @@ def _check_obj(data: bytes, caps: _Caps) -> ScanInfo:
 # STL, OFF
 
 
-def _load_stl(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
-    kw = _guarded("stl", lambda: _tm_stl.load_stl(io.BytesIO(data)))
-    if "vertices" not in kw or len(kw["vertices"]) == 0:
-        # trimesh returns an empty geometry for anything it cannot read as ASCII STL: only a real
-        # facet-less STL is "empty", anything else is not STL at all
-        is_binary_empty = len(data) == 84 and int(np.frombuffer(data[80:84], "<u4")[0]) == 0
-        is_ascii_empty = data.lstrip().lower().startswith(b"solid") and b"endsolid" in data.lower()
-        if is_binary_empty or is_ascii_empty:
-            raise ScanError("empty", "the STL file holds no facets", 422)
+#: A binary STL's triangle record: normal, three corners (float32), attribute bytes.
+_STL_DTYPE = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+_STL_KEYS = frozenset(("facet", "outer", "endloop", "endfacet"))
+
+
+def _stl_binary_rows(data: Any, caps: _Caps) -> np.ndarray | None:
+    """The triangle records of a binary STL (a view of ``data``), None when it is not one: binary exactly
+    when the length is 84 bytes plus 50 per triangle its count declares (trimesh's rule). The points (three
+    per triangle) are checked against the cap before anything is made."""
+    if len(data) < 84:
+        return None
+    n = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+    if len(data) - 84 != 50 * n:
+        return None
+    if n == 0:
+        raise ScanError("empty", "the STL file holds no facets", 422)
+    if 3 * n > caps.max_points:
+        raise _too_many_points(3 * n, caps.max_points)
+    return np.frombuffer(data, dtype=_STL_DTYPE, count=n, offset=84)
+
+
+def _stl_ascii_chunks(data: bytes, caps: _Caps):
+    """ASCII STL (``solid``, ``facet normal``, ``outer loop``, ``vertex x y z``, ``endloop``, ``endfacet``,
+    ``endsolid``; one solid or several in a row) read in windows of text: yields (k, 3) float64 corners in
+    order, three a triangle. Anything else is refused, with the line, and the point cap is checked as rows
+    come: a file of millions of junk lines is never split at once."""
+    if not data.lstrip()[:5].lower() == b"solid" or data.find(b"\x00") >= 0:
         raise _unparsable("stl", "neither binary STL (length mismatch) nor ASCII STL")
-    pts = np.asarray(kw["vertices"], dtype=np.float64).reshape(-1, 3)
-    faces = np.asarray(kw["faces"], dtype=np.int64).reshape(-1, 3)
-    return pts, faces, None
+    inside, n, lineno = False, 0, 0
+    for window in _text_windows(data, "stl"):
+        rows = []
+        for raw in window:
+            lineno += 1
+            parts = raw.split(None, 1)
+            if not parts:
+                continue
+            key = parts[0].lower()
+            if key == "vertex" and inside:
+                rows.append(parts[1] if len(parts) > 1 else "")
+            elif key in _STL_KEYS and inside:
+                continue
+            elif key == "solid" and not inside:
+                inside = True
+            elif key == "endsolid" and inside:
+                inside = False
+            else:
+                raise _unparsable("stl", f"line {lineno}: unexpected {key[:20]!r}")
+        n += len(rows)
+        if n > caps.max_points:
+            raise _too_many_points(n, caps.max_points, "points (or more)")
+        if rows:
+            yield _guarded("stl", lambda: _parse_xyz_rows(rows))
+    if inside:
+        raise _unparsable("stl", "no 'endsolid' after the last solid")
+    if n == 0:
+        raise ScanError("empty", "the STL file holds no facets", 422)
+    if n % 3:
+        raise _unparsable("stl", f"{n} vertices: not three a facet")
+
+
+def _load_stl(data: bytes, caps: _Caps) -> tuple[np.ndarray, np.ndarray | None, None]:
+    """STL by our own readers (never trimesh's, whose ASCII reader splits the whole text at once): the
+    corners in order, triangle i = points 3i, 3i+1, 3i+2 (STL shares no vertices)."""
+    rows = _stl_binary_rows(data, caps)
+    if rows is not None:
+        pts = np.asarray(rows["v"], dtype=np.float64).reshape(-1, 3)
+    else:
+        pts = np.concatenate(list(_stl_ascii_chunks(data, caps)))
+    return pts, np.arange(len(pts), dtype=np.int64).reshape(-1, 3), None
+
+
+def _check_stl(data: bytes, caps: _Caps) -> "ScanInfo":
+    rows = _stl_binary_rows(data, caps)
+    if rows is not None:
+        _check_points("stl", rows["v"].reshape(-1, 3), caps)  # float32, never float64
+        return ScanInfo("stl", 3 * len(rows), len(rows))
+    check = _StreamCheck("stl", caps)
+    for chunk in _stl_ascii_chunks(data, caps):
+        check.add(chunk)
+    n = check.finish()
+    return ScanInfo("stl", n, n // 3)
 
 
 _OFF_HEAD = re.compile(r"\A\s*(?:ST)?C?N?4?n?OFF[ \t]*\r?\n?\s*(\d+)\s+(\d+)", re.IGNORECASE)
@@ -1196,14 +1455,15 @@ def _open_checked(path: str | os.PathLike, file_type: str | None, caps: dict) ->
     return p, ft, size
 
 
-def _with_fast_ply(p: Path, size: int, caps: _Caps, use: Callable[[mmap.mmap, _PlyLayout], Any]) -> Any:
-    """``use(memory map, layout)`` when ``p`` is a PLY file the fast path reads; None otherwise.
+def _with_binary_ply(p: Path, size: int, caps: _Caps, use: Callable[[mmap.mmap, tuple], Any]) -> Any:
+    """``use(memory map, parsed header)`` when ``p`` is a binary PLY file; None otherwise (not a PLY, or
+    ASCII: the plain path reads the bytes).
 
     The header is checked against the caps first, with the same errors as :func:`load_scan_bytes`.
     The map is closed when ``use`` returns, or, while an exception's traceback still holds a view of
     it, when the last view goes.
     """
-    if not FAST_PLY or size == 0:
+    if size == 0:
         return None
     with open(p, "rb") as fh:
         # populated up front: one call maps the file's cached pages instead of a fault per page
@@ -1212,21 +1472,33 @@ def _with_fast_ply(p: Path, size: int, caps: _Caps, use: Callable[[mmap.mmap, _P
     try:
         if len(mm) != size or not (mm[:4] == b"ply\n" or mm[:5] == b"ply\r\n"):
             return None  # not a PLY (or changed under us): the plain path says what is wrong
-        parsed = _ply_header(mm)
-        if parsed[0] == "ascii":
-            return None  # counted by the plain path, which reads the bytes
-        n_vertices, _ = _check_ply_header(mm, caps, parsed)
-        if n_vertices == 0:
-            raise ScanError("empty", "the PLY file holds no vertices", 422)
-        layout = _guarded("ply", lambda: _fast_ply_layout(mm, parsed))
-        if layout is None:
+        if _ply_header(mm)[0] == "ascii":
             return None
-        return use(mm, layout)
+        return use(mm, _checked_ply_header(mm, caps))
     finally:
         try:
             mm.close()
         except BufferError:  # a traceback still holds a view: the map goes with it
             pass
+
+
+def _check_binary_ply(mm: mmap.mmap, parsed: tuple, caps: _Caps) -> "ScanInfo":
+    """A binary PLY checked on views of its memory map: the fast path's layout, else the general one's
+    (either byte order, any elements); polygons are checked without making their triangles."""
+    def run() -> ScanInfo:
+        layout = _fast_ply_layout(mm, parsed) if FAST_PLY else None
+        if layout is not None:
+            xyz, poly, _ = _fast_ply_views(mm, layout)
+        else:
+            xyz, poly, _ = _binary_ply_views(mm, parsed)
+        try:
+            _check_points("ply", xyz, caps)
+            n_tri = 0 if poly is None or not len(poly) else _polygon_check("ply", poly, len(xyz), caps)
+            return ScanInfo("ply", len(xyz), n_tri)
+        finally:
+            del xyz, poly  # no view of the map may outlive it
+
+    return _guarded("ply", run)
 
 
 def load_scan(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> Scan:
@@ -1251,36 +1523,25 @@ class ScanInfo:
 
 
 _STREAM_CHECKS: dict[str, Callable[[bytes, _Caps], "ScanInfo"]] = {"obj": _check_obj, "npy": _check_npy,
-                                                                    "npz": _check_npz}
+                                                                    "npz": _check_npz, "stl": _check_stl,
+                                                                    "ply": _check_ascii_ply}
 
 
 def check_scan_file(path: str | os.PathLike, file_type: str | None = None, **caps: int) -> ScanInfo:
     """Validate a scan file exactly as :func:`load_scan` would (same caps, same refusals, same codes)
     and count its points and faces, as cheaply as possible: the submit-time check of the web API.
 
-    A binary PLY the fast path reads is checked in place, on a memory map of the file: its header
-    against the caps, then finiteness, distinct points and face indices on views of the file's own
-    numbers (float32 stays float32: no copy of the data at all). Every other file is loaded by
+    A binary PLY is checked in place, on a memory map of the file: its header against the caps and the
+    body's size, then finiteness, distinct points and face indices on views of the file's own numbers
+    (float32 stays float32: no copy of the data at all). Text (XYZ, OBJ, ASCII PLY and STL), NPY/NPZ
+    and binary STL are read in pieces or as views and checked as they come; only OFF is loaded by
     :func:`load_scan`. The file must not be truncated while it is checked (a memory map would fault):
     the API checks its own private copy of an upload.
     """
     p, ft, size = _open_checked(path, file_type, caps)
     if ft == "ply":
         c = _caps_of(caps)
-
-        def check(mm: mmap.mmap, layout: _PlyLayout) -> ScanInfo:
-            def run() -> ScanInfo:
-                xyz, faces, _ = _fast_ply_views(mm, layout)
-                try:
-                    _check_points("ply", xyz, c)
-                    faces = _check_faces("ply", faces, len(xyz), c)
-                    return ScanInfo("ply", len(xyz), 0 if faces is None else len(faces))
-                finally:
-                    del xyz, faces  # no view of the map may outlive it
-
-            return _guarded("ply", run)
-
-        info = _with_fast_ply(p, size, c, check)
+        info = _with_binary_ply(p, size, c, lambda mm, parsed: _check_binary_ply(mm, parsed, c))
         if info is not None:
             return info
     if ft in _TEXT_TYPES or ft in _STREAM_CHECKS:

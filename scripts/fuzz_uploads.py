@@ -63,6 +63,45 @@ def _npy_header(descr: str, shape: tuple) -> bytes:
     return b"\x93NUMPY\x01\x00" + len(head).to_bytes(2, "little") + head
 
 
+def _mesh(n_faces: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A strip of triangles (n_faces + 2 vertices)."""
+    v = _points(n_faces + 2, seed)
+    f = np.stack([np.arange(n_faces), np.arange(n_faces) + 1, np.arange(n_faces) + 2], axis=1)
+    return v, f
+
+
+def _ply_mesh_binary(endian: str, size: int) -> bytes:
+    n = size // 25  # 12 bytes a vertex + 13 a triangle
+    v, f = _mesh(n)
+    rows = np.zeros(n, dtype=[("n", "u1"), ("v", endian + "i4", (3,))])
+    rows["n"], rows["v"] = 3, f
+    head = _ply_head("binary_" + ("big" if endian == ">" else "little") + "_endian", len(v),
+                     f"element face {n}\nproperty list uchar int vertex_indices\n")
+    return head + v.astype(endian + "f4").tobytes() + rows.tobytes()
+
+
+def _ply_mesh_ascii(size: int, mixed: bool = False) -> bytes:
+    n = size // 45
+    v, f = _mesh(n)
+    rows = [f"3 {a} {b} {c}" if not mixed or i % 2 else f"4 {a} {b} {c} {a}" for i, (a, b, c) in enumerate(f)]
+    return (_ply_head("ascii", len(v), f"element face {n}\nproperty list uchar int vertex_indices\n")
+            + "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in v).encode() + ("\n".join(rows) + "\n").encode())
+
+
+def _stl_binary(n: int) -> bytes:
+    rows = np.zeros(n, dtype=[("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    rows["v"] = _points(3 * n).reshape(n, 3, 3)
+    return b"solid binary".ljust(80, b" ") + np.uint32(n).tobytes() + rows.tobytes()
+
+
+def _stl_ascii(n: int) -> bytes:
+    tri = _points(3 * n).reshape(n, 3, 3)
+    facets = "".join("facet normal 0 0 1\n outer loop\n" + "".join(f"  vertex {x:.6f} {y:.6f} {z:.6f}\n"
+                                                                      for x, y, z in t)
+                     + " endloop\nendfacet\n" for t in tri)
+    return ("solid honest\n" + facets + "endsolid honest\n").encode()
+
+
 def cases(mb: float) -> dict[str, tuple[str, Callable[[], bytes]]]:
     """name -> (file type, bytes maker); sizes scale with ``mb``."""
     size = int(mb * 1_000_000)
@@ -99,6 +138,32 @@ def cases(mb: float) -> dict[str, tuple[str, Callable[[], bytes]]]:
         "npy_16_columns": ("npy", lambda: _npy_header("<f8", (size // 128, 16)) + b"\0" * (size // 128 * 128)),
         "npy_float128": ("npy", lambda: _npy_header("<f16", (size // 48, 3)) + b"\0" * (size // 48 * 48)),
         "stl_ascii_junk": ("stl", lambda: b"solid x\n" + b"facet normal 0 0 0\n" * (size // 19)),
+        # big-endian binary PLY: honest, 10 declared vertices then junk, an extra list element
+        "ply_be_honest": ("ply", lambda: _ply_head("binary_big_endian", size // 12)
+                          + _points(size // 12).astype(">f4").tobytes()),
+        "ply_be_10v_junk": ("ply", lambda: _ply_head("binary_big_endian", 10)
+                            + _points(10).astype(">f4").tobytes() + b"\x01" * size),
+        "ply_be_list_element": ("ply", lambda: _ply_head("binary_big_endian", 200,
+                                                         f"element junk {size // 5}\nproperty list uchar int v\n")
+                                + _points(200).astype(">f4").tobytes() + b"\x01\x00\x00\x00\x00" * (size // 5)),
+        "ply_be_mesh_honest": ("ply", lambda: _ply_mesh_binary(">", size)),
+        # ASCII PLY with faces: honest (triangles; triangles and quads), many faces on few vertices, junk
+        "ply_ascii_faces_honest": ("ply", lambda: _ply_mesh_ascii(size)),
+        "ply_ascii_mixed_polygons": ("ply", lambda: _ply_mesh_ascii(size, mixed=True)),
+        "ply_ascii_100v_many_faces": ("ply", lambda: _ply_head("ascii", 100, f"element face {size // 8}\n"
+                                                             "property list uchar int vertex_indices\n")
+                                      + b"".join(f"{i} {i % 7} {i % 3}\n".encode() for i in range(100))
+                                      + b"3 0 1 2\n" * (size // 8)),
+        "ply_ascii_faces_junk_rows": ("ply", lambda: _ply_head("ascii", 100, f"element face {size // 4}\n"
+                                                             "property list uchar int vertex_indices\n")
+                                      + b"".join(f"{i} {i % 7} {i % 3}\n".encode() for i in range(100))
+                                      + b"x\n" * (size // 4)),
+        # STL: honest binary and ASCII, a binary one whose length does not match its count
+        "stl_binary_honest": ("stl", lambda: _stl_binary(size // 50)),
+        "stl_binary_bad_length": ("stl", lambda: _stl_binary(size // 50)[:-7]),
+        "stl_ascii_honest": ("stl", lambda: _stl_ascii(size // 250)),
+        "stl_ascii_vertex_lines": ("stl", lambda: b"solid x\n" + b"vertex 1 2 3\n" * (size // 13)
+                                   + b"endsolid x\n"),
     }
 
 

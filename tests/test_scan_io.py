@@ -269,12 +269,6 @@ def test_obj_mtllib_is_never_opened(tmp_path: Path, mesh, monkeypatch) -> None:
     np.testing.assert_array_equal(scan.faces, faces)
 
 
-def test_refusing_resolver_refuses() -> None:
-    with pytest.raises(OSError):
-        scan_io._REFUSE.get("/etc/passwd")
-    assert scan_io._REFUSE.keys() == []
-
-
 def test_obj_quads_negative_indices_and_ngon_fan(cloud) -> None:
     body = "".join(f"v {_fmt(a)} {_fmt(b)} {_fmt(c)} 0.1 0.2 0.3\n" for a, b, c in cloud)  # v with colours
     body += "f 1 2 3 4\n"  # quad -> (0,1,2), (0,2,3)
@@ -646,6 +640,21 @@ def _ply_custom(props: list[tuple[str, str]], rows: np.ndarray, *, faces: np.nda
     return (eol.join(lines) + eol).encode() + body
 
 
+def _mutated(data: bytes, rng, op: str, byte=None, insert=None) -> bytes:
+    """``data`` with a few bytes changed (``flip``; ``byte()`` picks each new value), something inserted
+    (``insert()`` picks it) or the end cut off."""
+    b = bytearray(data)
+    if op == "flip":
+        for i in rng.integers(0, len(b), size=rng.integers(1, 8)):
+            b[i] = int(byte() if byte else rng.integers(256))
+    elif op == "insert":
+        i = int(rng.integers(len(b)))
+        b[i:i] = insert() if insert else rng.bytes(int(rng.integers(1, 16)))
+    else:
+        del b[int(rng.integers(len(b))):]
+    return bytes(b)
+
+
 def _fast_taken(data: bytes) -> bool:
     return scan_io._fast_ply_layout(data, scan_io._ply_header(data)) is not None
 
@@ -811,20 +820,14 @@ def test_fast_path_mutation_fuzz_agrees_with_trimesh(mesh, cloud, monkeypatch, t
     taken = 0
     for data in seeds:
         for _ in range(60):
-            b = bytearray(data)
             op = rng.integers(4)
-            if op == 0:
-                for i in rng.integers(0, len(b), size=rng.integers(1, 8)):
-                    b[i] = int(rng.integers(256))
-            elif op == 1:  # the body only, where the fast path does its own reading
+            if op == 1:  # the body only, where the fast path does its own reading
+                b = bytearray(data)
                 i = int(rng.integers(len(b) - 12 * 100, len(b)))
                 b[i:i + 4] = np.array([rng.choice([np.nan, np.inf, 1e30, -0.0])], "<f4").tobytes()
-            elif op == 2:
-                i = int(rng.integers(len(b)))
-                b[i:i] = rng.bytes(int(rng.integers(1, 16)))
+                mutated = bytes(b)
             else:
-                del b[int(rng.integers(len(b))):]
-            mutated = bytes(b)
+                mutated = _mutated(data, rng, ("flip", None, "insert", "cut")[op])
             fast = _outcome(lambda: load_scan_bytes(mutated, "ply", min_points=10))
             slow = _slow(mutated, monkeypatch, min_points=10)
             assert _same(fast, slow), (fast[:2], slow[:2])
@@ -895,3 +898,259 @@ def test_enough_distinct_hostile_copies_are_cheap() -> None:
     assert not scan_io._enough_distinct(pts, 100)
     assert scan_io._enough_distinct(pts, 99)
     assert time.perf_counter() - t0 < 5.0  # generous for a loaded CI machine; ~0.6 s here
+
+
+# --------------------------------------------------------------------------------------------------
+# every PLY layout and STL: our bounded readers give trimesh's arrays on the files trimesh reads, refuse
+# hostile ones fast, and check_scan_file (the API) reaches load_scan's (the worker's) verdict
+
+
+def _ply_file(fmt: str, props: list[tuple[str, str]], rows: np.ndarray, polys=None, index_type=("uchar", "int"),
+              before: tuple[str, int] | None = None, after: tuple[str, int] | None = None) -> bytes:
+    """A PLY of ``fmt`` (ascii, binary_little_endian, binary_big_endian): vertex ``props`` with ``rows``,
+    optional ``polys`` (lists of corners, ragged allowed in ASCII), and an extra element of ``n`` rows
+    (one int and one list of 2 ints) ``before`` the vertices or ``after`` the faces."""
+    codes = scan_io._PLY_NUMPY_TYPES
+    extra = "property int a\nproperty list uchar int pair\n"
+    head = ["ply", f"format {fmt} 1.0"]
+    if before:
+        head += [f"element {before[0]} {before[1]}", extra.strip()]
+    head += [f"element vertex {len(rows)}", *(f"property {t} {n}" for t, n in props)]
+    if polys is not None:
+        head += [f"element face {len(polys)}", f"property list {index_type[0]} {index_type[1]} vertex_indices"]
+    if after:
+        head += [f"element {after[0]} {after[1]}", extra.strip()]
+    out = ("\n".join(head + ["end_header"]) + "\n").encode()
+    if fmt == "ascii":
+        def extra_rows(n):
+            return "".join(f"{i} 2 {i} {i + 1}\n" for i in range(n))
+        body = extra_rows(before[1]) if before else ""
+        body += "".join(" ".join(repr(float(x)) if codes[t][0] == "f" else str(int(x)) for (t, _), x in zip(props, r))
+                        + "\n" for r in rows)
+        if polys is not None:
+            body += "".join(f"{len(p)} " + " ".join(str(int(i)) for i in p) + "\n" for p in polys)
+        body += extra_rows(after[1]) if after else ""
+        return out + body.encode()
+    e = "<" if fmt == "binary_little_endian" else ">"
+    xdt = np.dtype([("a", e + "i4"), ("n", "u1"), ("pair", e + "i4", (2,))])
+
+    def extra_block(n):
+        x = np.zeros(n, dtype=xdt)
+        x["a"], x["n"], x["pair"] = np.arange(n), 2, np.stack([np.arange(n), np.arange(n) + 1], 1)
+        return x.tobytes()
+
+    vdt = np.dtype([(n, e + codes[t]) for t, n in props])
+    v = np.zeros(len(rows), dtype=vdt)
+    for j, (_, n) in enumerate(props):
+        v[n] = rows[:, j]
+    body = (extra_block(before[1]) if before else b"") + v.tobytes()
+    if polys is not None:
+        p = np.asarray(polys)
+        fdt = np.dtype([("n", e + codes[index_type[0]]), ("v", e + codes[index_type[1]], (p.shape[1],))])
+        f = np.zeros(len(p), dtype=fdt)
+        f["n"], f["v"] = p.shape[1], p
+        body += f.tobytes()
+    return out + body + (extra_block(after[1]) if after else b"")
+
+
+def _trimesh_ply(data: bytes) -> dict:
+    from trimesh.exchange.ply import load_ply
+
+    return load_ply(io.BytesIO(data), fix_texture=False, skip_materials=True)
+
+
+def _tri_set(faces: np.ndarray) -> set:
+    return {frozenset(map(int, f)) for f in faces}
+
+
+def _check_any(tmp_path: Path, data: bytes, ft: str, **caps):
+    p = tmp_path / f"upload.{ft}"
+    p.write_bytes(data)
+    try:
+        info = scan_io.check_scan_file(p, ft, **caps)
+    except ScanError as e:
+        return ("error", e.code, e.status, e.message)
+    return ("info", info.num_points, info.num_faces)
+
+
+def _load_verdict(data: bytes, ft: str, **caps):
+    try:
+        s = load_scan_bytes(data, ft, **caps)
+    except ScanError as e:
+        return ("error", e.code, e.status, e.message)
+    return ("info", s.num_points, s.num_faces)
+
+
+PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+@pytest.mark.parametrize("fmt", PLY_FORMATS)
+def test_every_ply_layout_reads_as_trimesh_does(fmt, mesh, cloud, tmp_path) -> None:
+    """Big-endian and ASCII meshes, normals, colours, extra elements with lists before and after, uint16
+    indices: the points, faces and normals trimesh reads (and check_scan_file counts what load_scan loads)."""
+    verts, faces = mesh
+    normals = cloud / np.linalg.norm(cloud, axis=1, keepdims=True)
+    rgb = np.random.default_rng(RNG_SEED + 9).integers(0, 256, size=(len(cloud), 3))
+    f3 = [("float", "x"), ("float", "y"), ("float", "z")]
+    files = {
+        "mesh": _ply_file(fmt, f3, verts, faces),
+        "mesh-ushort-uint": _ply_file(fmt, f3, verts, faces, index_type=("ushort", "uint")),
+        "cloud-normals-rgb": _ply_file(fmt, [("double", "x"), ("double", "y"), ("double", "z"), ("float", "nx"),
+                                             ("float", "ny"), ("float", "nz"), ("uchar", "red"),
+                                             ("uchar", "green"), ("uchar", "blue")],
+                                       np.hstack([cloud, normals, rgb])),
+        "mesh-extra-elements": _ply_file(fmt, f3 + [("uchar", "red")], np.hstack([verts, verts[:, :1] * 0 + 7]),
+                                         faces, before=("junk", 5), after=("tail", 9)),
+    }
+    for name, data in files.items():
+        ours, ref = load_scan_bytes(data, "ply"), _trimesh_ply(data)
+        np.testing.assert_array_equal(ours.points, np.asarray(ref["vertices"], dtype=np.float64), err_msg=name)
+        if "faces" in ref:
+            np.testing.assert_array_equal(ours.faces, ref["faces"], err_msg=name)
+        else:
+            assert ours.faces is None, name
+        if "vertex_normals" in ref:
+            np.testing.assert_array_equal(ours.normals, np.asarray(ref["vertex_normals"], dtype=np.float64))
+        assert _check_any(tmp_path, data, "ply") == ("info", ours.num_points, ours.num_faces), name
+    np.testing.assert_allclose(load_scan_bytes(files["mesh"], "ply").points, verts, atol=1e-6)  # order kept
+
+
+@pytest.mark.parametrize("fmt", PLY_FORMATS)
+def test_ply_polygons_become_the_triangles_trimesh_makes(fmt, mesh, tmp_path) -> None:
+    """Quads (and, in ASCII, triangles, quads and pentagons mixed): fanned polygon by polygon, the same
+    triangles as trimesh's triangulation (all-quad files trimesh left as quads, which were refused)."""
+    from trimesh.geometry import triangulate_quads
+
+    verts, _ = mesh
+    rng = np.random.default_rng(RNG_SEED + 10)
+    quads = [list(rng.choice(len(verts), 4, replace=False)) for _ in range(50)]
+    polys = quads if fmt != "ascii" else [q[:3] if i % 3 == 0 else q + ([int(q[0]) ^ 1] if i % 3 == 2 else [])
+                                          for i, q in enumerate(quads)]
+    data = _ply_file(fmt, [("float", "x"), ("float", "y"), ("float", "z")], verts, polys)
+    s = load_scan_bytes(data, "ply")
+    assert _tri_set(s.faces) == _tri_set(triangulate_quads([np.asarray(p) for p in polys]))
+    assert len(s.faces) == sum(len(p) - 2 for p in polys)
+    np.testing.assert_array_equal(s.faces[:2], [[polys[0][0], polys[0][1], polys[0][2]],
+                                                [polys[1][0], polys[1][1], polys[1][2]]][:2 if fmt == "ascii" else 1]
+                                  + ([] if fmt == "ascii" else [[polys[0][0], polys[0][2], polys[0][3]]]))
+    assert _check_any(tmp_path, data, "ply") == ("info", len(verts), len(s.faces))
+
+
+def test_stl_reads_as_trimesh_does_and_more(mesh, tmp_path) -> None:
+    """Binary and ASCII STL: trimesh's corners in order; ASCII with several solids in a row too."""
+    from trimesh.exchange.stl import load_stl
+
+    verts, faces = mesh
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    for data in (tm.export(file_type="stl"), tm.export(file_type="stl_ascii").encode()):
+        s, ref = load_scan_bytes(data, "stl"), load_stl(io.BytesIO(data))
+        np.testing.assert_array_equal(s.points, np.asarray(ref["vertices"], dtype=np.float64))
+        np.testing.assert_array_equal(s.faces, ref["faces"])
+        assert _check_any(tmp_path, data, "stl") == ("info", 3 * len(faces), len(faces))
+    one = tm.export(file_type="stl_ascii").encode()
+    two = load_scan_bytes(one + b"\n" + one.replace(b"solid", b"SOLID"), "stl")
+    np.testing.assert_array_equal(two.points, np.vstack([verts[faces].reshape(-1, 3)] * 2))
+    assert _check_any(tmp_path, one + one, "stl") == ("info", 6 * len(faces), 2 * len(faces))
+
+
+def _be_cloud(n: int) -> bytes:
+    return _header("binary_big_endian", n) + np.random.default_rng(3).normal(size=(n, 3)).astype(">f4").tobytes()
+
+
+@pytest.mark.parametrize("label,data,ft,code,words", [
+    ("be-10-vertices-then-junk", _be_cloud(10)[:-0 or None] + b"\x01" * 5_000_000, "ply", "unparsable",
+     "bytes after the elements"),
+    ("be-truncated", _be_cloud(500)[:-5], "ply", "unparsable", "truncated"),
+    ("binary-list-lengths-differ", _header("binary_big_endian", 200, 2) + _be_cloud(200)[len(_header(
+        "binary_big_endian", 200)):] + b"\x03" + b"\0" * 12 + b"\x02" + b"\0" * 12, "ply", "unparsable",
+     "differ in length"),
+    ("binary-list-of-billions", _header("binary_little_endian", 200).replace(
+        b"end_header", b"element junk 1\nproperty list uint int v\nend_header") + b"\0" * 2400
+     + np.uint32(4_000_000_000).tobytes(), "ply", "unparsable", "declares 4000000000 items"),
+    ("element-twice", _header("ascii", 1).replace(b"end_header", b"element vertex 1\nend_header"), "ply",
+     "unparsable", "declared twice"),
+    ("ascii-face-out-of-range", _header("ascii", 120, 1) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(120))
+     + b"3 0 1 120\n", "ply", "unparsable", "outside 0..119"),
+    ("ascii-face-not-an-integer", _header("ascii", 120, 1) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(120))
+     + b"3 0 1 2.5\n", "ply", "unparsable", "not an integer"),
+    ("ascii-face-of-two", _header("ascii", 120, 1) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(120))
+     + b"2 0 1\n", "ply", "unparsable", "2 corners"),
+    ("ascii-row-too-short", _header("ascii", 120) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(119))
+     + b"1 2\n", "ply", "unparsable", "too few numbers"),
+    ("ascii-row-too-long", _header("ascii", 120) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(119))
+     + b"1 2 3 4\n", "ply", "unparsable", "does not match"),
+    ("ascii-faces-then-junk", _header("ascii", 120, 1) + b"".join(f"{i} {i % 7} 1\n".encode() for i in range(120))
+     + b"3 0 1 2\n" + b"junk\n" * 100_000, "ply", "unparsable", "after the rows"),
+    ("stl-unknown-line", b"solid a\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nrm -rf\n", "stl", "unparsable",
+     "line 5"),
+    ("stl-no-endsolid", b"solid a\nfacet normal 0 0 1\nouter loop\n" + b"vertex 0 0 0\n" * 300, "stl", "unparsable",
+     "endsolid"),
+    ("stl-not-three-a-facet", b"solid a\n" + b"vertex 0 0 0\n" * 301 + b"endsolid a\n", "stl", "unparsable",
+     "not three a facet"),
+    ("stl-binary-bad-length", b"\0" * 80 + np.uint32(1000).tobytes() + b"\0" * 49_999, "stl", "unparsable",
+     "neither binary"),
+    ("stl-binary-too-many", b"\0" * 80 + np.uint32(1000).tobytes() + b"\0" * 50_000, "stl", "too_many_points",
+     "3000 points"),
+])
+def test_hostile_ply_and_stl_are_refused_fast_and_alike(label, data, ft, code, words, tmp_path) -> None:
+    import time
+
+    caps = {"max_points": 2000} if label == "stl-binary-too-many" else {}
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        e = _err(data, ft, **caps)
+        dt = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert (e.code, e.status) == (code, 413 if code == "too_many_points" else 422), (label, e.code, e.message)
+    assert words in e.message, (label, e.message)
+    assert dt < 2.0, (label, dt)
+    assert peak < 2_000_000 + len(data) // 4, (label, peak)  # no copy of the upload, let alone arrays per line
+    assert _check_any(tmp_path, data, ft, **caps) == ("error", e.code, e.status, e.message), label
+
+
+def test_ascii_ply_with_many_faces_costs_about_its_size(tmp_path) -> None:
+    """100 vertices and 600,000 triangles in ASCII (4.8 MB): trimesh's reader made an array per line
+    (~60x the upload, ~300 MB); ours reads windows of text with numpy: the result's own arrays (twice, while
+    the windows' pieces are joined) and no more."""
+    data = (_header("ascii", 100, 600_000) + b"".join(f"{i} {i % 7} {i % 3}\n".encode() for i in range(100))
+            + b"3 0 1 2\n" * 600_000)
+    tracemalloc.start()
+    try:
+        s = load_scan_bytes(data, "ply")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert (s.num_points, s.num_faces) == (100, 600_000)
+    result = s.points.nbytes + s.faces.nbytes  # 14.4 MB of int64 triangles
+    assert peak < 2 * result + len(data) + 2_000_000, (peak, result)
+    assert _check_any(tmp_path, data, "ply") == ("info", 100, 600_000)
+
+
+@pytest.mark.parametrize("fmt", ["binary_big_endian", "ascii", "stl-binary", "stl-ascii"])
+def test_mutated_ply_and_stl_checked_as_loaded(fmt, mesh, cloud, tmp_path) -> None:
+    """Random byte flips, insertions and cuts: check_scan_file (the API's check) reaches exactly the
+    verdict of load_scan_bytes (the worker's load), code and message included."""
+    verts, faces = mesh
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    ft = "stl" if fmt.startswith("stl") else "ply"
+    seeds = {"binary_big_endian": [_ply_file(fmt, [("float", "x"), ("float", "y"), ("float", "z")], verts, faces),
+                                   _be_cloud(300)],
+             "ascii": [_ply_file(fmt, [("float", "x"), ("float", "y"), ("float", "z")], verts, faces),
+                       tm.export(file_type="ply", encoding="ascii")],
+             "stl-binary": [tm.export(file_type="stl")],
+             "stl-ascii": [tm.export(file_type="stl_ascii").encode()]}[fmt]
+    rng = np.random.default_rng(RNG_SEED + 12)
+    verdicts = set()
+    for data in seeds:
+        for _ in range(60):
+            mutated = _mutated(data, rng, ("flip", "insert", "cut")[rng.integers(3)],
+                               byte=lambda: rng.choice([rng.integers(256), ord(" "), ord("\n"), ord("9"), ord("-")]),
+                               insert=lambda: rng.choice([rng.bytes(int(rng.integers(1, 16))), b"\n", b" 7",
+                                                          b"3 1 2 3\n"]))
+            loaded = _load_verdict(mutated, ft, min_points=10)
+            assert _check_any(tmp_path, mutated, ft, min_points=10) == loaded, loaded
+            verdicts.add(loaded[1] if loaded[0] == "error" else "ok")
+    assert "ok" in verdicts and len(verdicts) >= 2, verdicts  # the fuzz reached both kinds of verdict

@@ -21,7 +21,12 @@ EXPECTED = {  # hostile cases and their verdicts (the honest ones must pass)
     "npz_float128_points": "422 unparsable", "npz_16_columns_compressed": "422 unparsable",
     "npz_many_members": "422 unparsable", "npy_float128": "422 unparsable",
     "xyz_short_rows": "422 too_few_points", "obj_v_lines": "422 too_few_points",
+    "ply_be_10v_junk": "422 unparsable", "ply_ascii_faces_junk_rows": "422 unparsable",
+    "stl_binary_bad_length": "422 unparsable", "stl_ascii_junk": "422 unparsable",
+    "stl_ascii_vertex_lines": "422 too_few_points",
 }
+ACCEPTED = {"ply_binary_extra_element", "ply_be_list_element", "ply_ascii_mixed_polygons",
+            "ply_ascii_100v_many_faces"}  # odd but valid: accepted, at a bounded cost
 
 
 @pytest.fixture(scope="module")
@@ -39,5 +44,13 @@ def test_validation_of_any_upload_is_bounded(rows, case):
     assert r["message_chars"] < 400, r  # e.g. an archive's member names are not echoed back
     if case in EXPECTED:
         assert r["verdict"] == EXPECTED[case]
-    elif case.endswith("_honest"):
+    elif case.endswith("_honest") or case in ACCEPTED:
         assert r["verdict"].startswith("ok"), r
+
+
+def test_big_uploads_of_binary_layouts_cost_no_copy():
+    """At 20 MB the bound's constant no longer hides a copy: big-endian PLY and binary STL were read by
+    trimesh at ~5x their size; they are checked on views (one native copy of the points at most)."""
+    for r in fuzz.run_all(20.0, ["ply_be_honest", "ply_be_mesh_honest", "stl_binary_honest"]):
+        assert r["verdict"].startswith("ok"), r
+        assert r["extra_bytes"] < 2.5 * r["bytes"] + 4e6, (r["case"], r["extra_bytes"] / r["bytes"])
