@@ -38,3 +38,24 @@ def write_smpl_format_model(path) -> dict[str, np.ndarray]:
     arrays = merged_model_arrays()
     _write_fake_smpl_pkl(path, arrays)
     return arrays
+
+
+def write_t_pose_smpl_format_model(path, abduction: float) -> dict[str, np.ndarray]:
+    """The same model with its rest pose in a T pose, as real SMPL's is: the arrays of
+    ``merged_model_arrays`` with ``v_template`` replaced by that model posed with both shoulders raised by
+    ``abduction`` (radians, about z). Returns the arrays written (``v_template`` the T pose)."""
+    import torch
+
+    from model.body_model import load_body_model
+    from model.body_transfer import LEFT_SHOULDER_Z, RIGHT_SHOULDER_Z
+
+    arrays = merged_model_arrays()
+    _write_fake_smpl_pkl(path, arrays)
+    rest = load_body_model(path)
+    params = rest.zero_params(1)
+    params["body_pose"][0, LEFT_SHOULDER_Z], params["body_pose"][0, RIGHT_SHOULDER_Z] = abduction, -abduction
+    with torch.no_grad():
+        posed = rest(**params).vertices[0].numpy().astype(np.float64)
+    arrays = dict(arrays, v_template=posed)
+    _write_fake_smpl_pkl(path, arrays)
+    return arrays
