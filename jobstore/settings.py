@@ -35,9 +35,10 @@ class Settings(BaseSettings):
 
     # --- API ---------------------------------------------------------------------------------------
     api_keys: str = Field("", description="Comma-separated API keys; empty = no auth on /v1.")
-    allow_unauthenticated_public: bool = Field(False, description="Let `nficp serve` listen beyond "
-                                               "loopback with no API keys (anyone who reaches it can submit "
-                                               "and read every job); without it, it refuses to start.")
+    allow_unauthenticated_public: bool = Field(False, description="Let the API listen beyond loopback "
+                                               "with no API keys (anyone who reaches it can submit and read "
+                                               "every job); without it, it refuses to start (`nficp serve`, "
+                                               "uvicorn, the image) or to answer (403).")
     auth_failures_per_minute: int = Field(20, ge=0, description="Missing or wrong API keys one client "
                                           "address may send per minute; past that every /v1 request from "
                                           "it is 429 (Retry-After) until the minute ends. 0 = unlimited.")

@@ -17,7 +17,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from jobstore.logs import configure_logging
 
-from . import errors
+from . import errors, listen_guard
 from .metrics import build_registry
 from .routes import batches, correspondences, health, jobs, listing, view
 from .settings import Settings, get_settings
@@ -37,6 +37,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(_app):
+        # Without API keys, never serve beyond loopback unless opted in: raising here makes uvicorn exit
+        # (status 3) before it binds, however the app was started.
+        listen_guard.check_startup(settings)
         # Everything loaded so far (FastAPI, pydantic, Celery, numpy, trimesh...) lives as long as the
         # process: keep it out of the collector's full passes, which otherwise walk those objects and
         # stall every request in flight for 30-55 ms now and then (measured here under upload load).
@@ -57,6 +60,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            allow_methods=["GET", "POST", "DELETE"], allow_headers=["*"])
 
     app.add_middleware(AccessLog, submit_hist=submit_hist)
+    if listen_guard.refusal("0.0.0.0", settings):  # no keys, no opt-in: refuse what comes in from outside
+        app.add_middleware(listen_guard.LocalAddressGuard)
 
     for r in (jobs.router, listing.router, view.router, batches.router, correspondences.router, health.router):
         app.include_router(r)

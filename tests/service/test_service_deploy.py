@@ -101,7 +101,7 @@ def test_compose_redis_refuses_writes_when_full_instead_of_evicting():
 def test_compose_api_needs_keys_or_the_explicit_opt_in():
     """The API listens on 0.0.0.0 in its container, published on every interface: compose refuses to start
     without NFICP_API_KEYS, and with them empty `nficp serve` refuses unless the opt-in is set."""
-    from nficp.serve import _may_listen
+    from service.listen_guard import refusal
 
     api = COMPOSE["services"]["api"]
     host = api["command"][api["command"].index("--host") + 1]
@@ -113,9 +113,9 @@ def test_compose_api_needs_keys_or_the_explicit_opt_in():
 
     with pytest.raises(LookupError, match="NFICP_API_KEYS"):
         settings({})
-    assert _may_listen(host, settings({"NFICP_API_KEYS": "k1,k2"}))
-    assert not _may_listen(host, settings({"NFICP_API_KEYS": ""}))
-    assert _may_listen(host, settings({"NFICP_API_KEYS": "", "NFICP_ALLOW_UNAUTHENTICATED_PUBLIC": "1"}))
+    assert refusal(host, settings({"NFICP_API_KEYS": "k1,k2"})) is None
+    assert "NFICP_API_KEYS" in refusal(host, settings({"NFICP_API_KEYS": ""}))
+    assert refusal(host, settings({"NFICP_API_KEYS": "", "NFICP_ALLOW_UNAUTHENTICATED_PUBLIC": "1"})) is None
     assert "NFICP_ALLOW_UNAUTHENTICATED_PUBLIC=1" in (ROOT / "docker-compose.yml").read_text()
 
 
