@@ -16,6 +16,9 @@ Layout, all under ``<prefix>:``:
                            ``GET /v1/jobs`` (entries of deleted jobs are removed with them)
 - ``callbacks``            sorted set: jobs with a ``callback_url`` whose callback is not delivered yet, by
                            when to look at them next (``jobstore.callbacks``)
+- ``unfinished:<principal>`` sorted set: the slots of one principal's cap on unfinished jobs, by when each
+                           was taken: a job id, reserved by one Lua script (count and reserve at once) before
+                           its upload is validated, so concurrent submissions never pass the cap together
 
 Status changes go through Lua scripts so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
@@ -146,6 +149,35 @@ redis.call('ZADD', KEYS[5], ARGV[1], ARGV[4])
 return 'requeued'
 """
 
+# Reserve slots of a principal's cap on unfinished jobs, atomically. KEYS[1] the principal's unfinished
+# zset; ARGV[1] the job-hash key prefix, ARGV[2] the cap, ARGV[3] now, ARGV[4] how long a reservation
+# without a record lives, ARGV[5..] the new job ids. When they do not fit, entries that no longer count are
+# dropped first: jobs that ended, and ids with no record that are older than a reservation lives (a
+# submit that died, or a job deleted since). Returns {1, count before} or {0, count}.
+_RESERVE = """
+local key, prefix, cap, now, ttl = KEYS[1], ARGV[1], tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4])
+local n_new = #ARGV - 4
+local count = redis.call('ZCARD', key)
+if count + n_new > cap then
+  local entries = redis.call('ZRANGE', key, 0, -1, 'WITHSCORES')
+  for i = 1, #entries, 2 do
+    local id, taken = entries[i], tonumber(entries[i + 1])
+    local status = redis.call('HGET', prefix .. id, 'status')
+    if status == 'succeeded' or status == 'failed' or status == 'canceled' or (not status and taken < now - ttl) then
+      redis.call('ZREM', key, id)
+      count = count - 1
+    end
+  end
+  if count + n_new > cap then return {0, count} end
+end
+for i = 5, #ARGV do redis.call('ZADD', key, now, ARGV[i]) end
+return {1, count}
+"""
+
+#: Seconds a slot reserved for a submission stays counted without a job record (the upload is validated
+#: meanwhile; an API that died in between leaves it): past that, a full key drops it.
+RESERVATION_TTL_S = 900
+
 # Set fields of a job only if its record exists (HSET alone would create a hash without an id).
 _UPDATE = """
 if redis.call('HEXISTS', KEYS[1], 'id') == 0 then return 0 end
@@ -270,6 +302,7 @@ class JobStore:
         self._renew = self.r.register_script(_RENEW)
         self._reap = self.r.register_script(_REAP)
         self._update = self.r.register_script(_UPDATE)
+        self._reserve = self.r.register_script(_RESERVE)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "nficp") -> "JobStore":
@@ -359,6 +392,7 @@ class JobStore:
         pipe = self.r.pipeline(transaction=True)
         if status:
             pipe.zrem(self.k("owner", principal or ""), job_id)
+            pipe.zrem(self.k("unfinished", principal or ""), job_id)
         pipe.zrem(self.k("callbacks"), job_id)
         pipe.delete(self.k("job", job_id))
         pipe.zrem(self.k("outbox"), job_id)
@@ -452,6 +486,23 @@ class JobStore:
         # Only the holder releases: compare-and-delete.
         self.r.eval("if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end "
                     "return 0", 1, key, token)
+
+    # --- the cap on unfinished jobs per principal ------------------------------------------------------
+    def reserve_unfinished(self, principal: str, job_ids: list[str], cap: int,
+                           now: float | None = None) -> tuple[bool, int]:
+        """Take one slot of ``principal``'s cap for each of ``job_ids`` (a batch takes all or none), in one
+        Lua script: the check and the reservation cannot be split by a concurrent submission. Returns
+        (reserved, the unfinished count before them). The slots count from now on; a job that ends frees
+        its slot (dropped the next time the key looks full)."""
+        ok, count = self._reserve(keys=[self.k("unfinished", principal)],
+                                  args=[self.k("job", ""), int(cap), repr(time.time() if now is None else now),
+                                        RESERVATION_TTL_S, *job_ids])
+        return bool(ok), int(count)
+
+    def release_unfinished(self, principal: str, *job_ids: str) -> None:
+        """Give back the slots of a submission that created no job (refused upload, failed enqueue)."""
+        if job_ids:
+            self.r.zrem(self.k("unfinished", principal), *job_ids)
 
     # --- idempotency -----------------------------------------------------------------------------------
     def reserve_idempotency(self, scope: str, key: str, target_id: str, ttl_s: int = 86400) -> str | None:

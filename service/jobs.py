@@ -71,29 +71,26 @@ def check_device(settings, options: JobOptions) -> None:
                        "(NFICP_GPU_QUEUE is unset); use device 'auto' or 'cpu'")
 
 
-def _unfinished_key(state: ServiceState, principal: str) -> str:
-    return state.store.k("unfinished", principal)
-
-
-def check_quota(state: ServiceState, principal: str, n_new: int) -> None:
-    """429 ``too_many_queued`` when ``principal`` would have more than ``max_queued_per_key`` unfinished
-    jobs. One ZCARD per submit; the set is pruned of finished (or deleted) jobs only when it looks full."""
+def reserve_quota(state: ServiceState, principal: str, job_ids: list[str]) -> None:
+    """Take a slot of ``principal``'s cap (``max_queued_per_key`` unfinished jobs) for each new job, or 429
+    ``too_many_queued``. Atomic in Redis (one script counts and reserves), so concurrent submissions, in
+    any number of API processes, never pass the cap together. Give the slots back with
+    :func:`release_quota` when the submission creates no job."""
     cap = state.settings.max_queued_per_key
     if cap <= 0:
         return
-    key = _unfinished_key(state, principal)
-    if state.redis.zcard(key) + n_new <= cap:
-        return
-    ids = state.redis.zrange(key, 0, -1)
-    pipe = state.redis.pipeline(transaction=False)
-    for job_id in ids:
-        pipe.hget(state.store.k("job", job_id), "status")
-    done = [j for j, st in zip(ids, pipe.execute()) if st is None or st in TERMINAL]
-    if done:
-        state.redis.zrem(key, *done)
-    if len(ids) - len(done) + n_new > cap:
-        raise APIError(429, "too_many_queued", f"this API key has {len(ids) - len(done)} unfinished jobs; "
+    ok, count = state.store.reserve_unfinished(principal, job_ids, cap)
+    if not ok:
+        raise APIError(429, "too_many_queued", f"this API key has {count} unfinished jobs; "
                        f"the limit is {cap}: wait for some to finish", headers={"Retry-After": "30"})
+
+
+def release_quota(state: ServiceState, principal: str, job_ids: list[str]) -> None:
+    if state.settings.max_queued_per_key > 0:
+        try:
+            state.store.release_unfinished(principal, *job_ids)
+        except Exception:  # Redis away: the slot is dropped once stale (RESERVATION_TTL_S)
+            log.warning("could not give back the quota of a refused submission", exc_info=True)
 
 
 def _enqueue(state: ServiceState, jobs: list[Job], upload_bytes: int = 0) -> None:
@@ -103,8 +100,6 @@ def _enqueue(state: ServiceState, jobs: list[Job], upload_bytes: int = 0) -> Non
         state.producer.send_task(task, args=[job.id], task_id=job.id, queue=queue_for(state.settings, job.options))
     pipe = state.redis.pipeline(transaction=False)  # one round trip for the bookkeeping after the send
     state.store.outbox_done(*(job.id for job in jobs), pipe=pipe)
-    for job in jobs:
-        pipe.zadd(_unfinished_key(state, job.principal), {job.id: job.created_at})
     if upload_bytes:
         state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
     pipe.execute()
@@ -197,9 +192,14 @@ def accept_register_uploads(state: ServiceState, files: list[UploadedFile], opti
     loop once."""
     check_device(state.settings, options)
     callback_url = checked_callback(state.settings, callback_url)
-    check_quota(state, principal, len(files))
-    points = validate_files(state, files)
-    return create_register_jobs(state, files, points, options, principal, batch_id, job_ids, callback_url)
+    job_ids = job_ids or [new_id() for _ in files]
+    reserve_quota(state, principal, job_ids)
+    try:
+        points = validate_files(state, files)
+        return create_register_jobs(state, files, points, options, principal, batch_id, job_ids, callback_url)
+    except BaseException:
+        release_quota(state, principal, job_ids)
+        raise
 
 
 def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
@@ -254,8 +254,17 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
                           options: JobOptions, principal: str, job_id: str | None = None) -> Job:
     """``sides`` maps scan_a/scan_b to an upload or a finished registration job's id."""
     check_device(state.settings, options)
-    check_quota(state, principal, 1)
     job_id = job_id or new_id()
+    reserve_quota(state, principal, [job_id])
+    try:
+        return _correspondence_job(state, sides, points, options, principal, job_id)
+    except BaseException:
+        release_quota(state, principal, [job_id])
+        raise
+
+
+def _correspondence_job(state: ServiceState, sides: dict[str, UploadedFile | str], points: dict[str, int],
+                        options: JobOptions, principal: str, job_id: str) -> Job:
     inputs, sources = [], {}
     for slot in ("scan_a", "scan_b"):
         side = sides[slot]

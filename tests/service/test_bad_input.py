@@ -228,6 +228,65 @@ def test_unfinished_jobs_per_key_are_capped(make_client, env):
     assert b["status"] == "queued"
 
 
+@pytest.mark.timeout(180)
+def test_the_cap_holds_under_concurrent_submissions(env):
+    """24 clients submit at once to a real API with 8 validation threads and a cap of 3: exactly 3 jobs are
+    accepted, every other submission is 429 too_many_queued, and 3 messages are queued (the cap is taken
+    atomically in Redis with the job's id, not counted first and written later)."""
+    import httpx
+    from concurrent.futures import ThreadPoolExecutor
+
+    env.vars.update(NFICP_MAX_QUEUED_PER_KEY="3", NFICP_VALIDATION_WORKERS="8", NFICP_RATE_LIMIT_PER_MINUTE="0")
+    _, url = env.start_api()
+    scan = ply_bytes(blob_points(60_000, seed=3))
+    gate = threading.Barrier(24)
+
+    def one(_):
+        with httpx.Client(timeout=120) as c:
+            gate.wait()
+            r = c.post(url + "/v1/jobs", files={"scan": ("scan.ply", scan)})
+            return r.status_code, (r.json().get("error") or {}).get("code")
+
+    with ThreadPoolExecutor(24) as pool:
+        answers = list(pool.map(one, range(24)))
+    assert sorted(answers).count((202, None)) == 3, answers
+    assert all(a == (429, "too_many_queued") for a in answers if a[0] != 202), answers
+    assert queue_depth(env.redis(), env.settings()) == 3
+
+
+def test_quota_reservations_are_atomic_in_redis(env):
+    """The store's own check-and-reserve, from 40 threads at once on one key: never more than the cap; a
+    released reservation (a refused upload) frees its slot; finished jobs and stale reservations are pruned
+    when the key looks full."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from jobstore import JobStore, new_id
+
+    store = JobStore(env.redis(), env.prefix)
+    gate = threading.Barrier(40)
+
+    def reserve(_):
+        job_id = new_id()
+        gate.wait()
+        return job_id if store.reserve_unfinished("key:a", [job_id], cap=7)[0] else None
+
+    with ThreadPoolExecutor(40) as pool:
+        won = [j for j in pool.map(reserve, range(40)) if j]
+    assert len(won) == 7
+    assert not store.reserve_unfinished("key:a", [new_id()], cap=7)[0]
+    assert store.reserve_unfinished("key:b", [new_id() for _ in range(7)], cap=7)[0]  # keys are apart
+    store.release_unfinished("key:a", won[0])
+    assert store.reserve_unfinished("key:a", [new_id()], cap=7)[0]
+    # a job of won[1]'s id that ended is pruned once the key is full; a batch asks for all its slots at once
+    store.create(won[1], "register", options={}, inputs=[], principal="key:a")
+    store.transition(won[1], "failed", error={"code": "x", "message": "x"})
+    assert not store.reserve_unfinished("key:a", [new_id(), new_id()], cap=7)[0]
+    assert store.reserve_unfinished("key:a", [new_id()], cap=7)[0]
+    # a reservation whose submit died (no record, older than its lifetime) is pruned too
+    assert store.reserve_unfinished("key:c", ["0" * 32], cap=1, now=time.time() - 10_000)[0]
+    assert store.reserve_unfinished("key:c", [new_id()], cap=1)[0]
+
+
 def test_partial_uploads_left_by_a_crash_are_swept(client, env):
     from service.jobs import sweep_partial_uploads
 
