@@ -6,6 +6,10 @@ The API sends tasks by name through a bare Celery app built here, so it never im
 
 from __future__ import annotations
 
+import base64
+import json
+import uuid
+
 from celery import Celery
 
 from .settings import Settings
@@ -47,7 +51,7 @@ def make_producer(settings: Settings) -> Celery:
 
 def queue_depth(client, settings: Settings) -> int:
     """Messages waiting in the broker (kombu keeps one list per priority step: name, name\\x06\\x16N)."""
-    base = f"{settings.key_prefix}:celery:{settings.queue}"
+    base = broker_key(settings, settings.queue)
     pipe = client.pipeline(transaction=False)
     pipe.llen(base)
     for step in (3, 6, 9):
@@ -72,3 +76,29 @@ def queue_for(settings: Settings, options: dict) -> str:
 def send_job(producer: Celery, settings: Settings, job) -> None:
     """Send the message of ``job`` (a ``jobstore.Job``) by task name; task id = job id."""
     producer.send_task(task_for(job.kind), args=[job.id], task_id=job.id, queue=queue_for(settings, job.options))
+
+
+def broker_key(settings: Settings, queue: str) -> str:
+    """The Redis list a queue's messages wait in (default priority), as kombu names it."""
+    return f"{settings.key_prefix}:celery:{queue}"
+
+
+def push_job(pipe, producer: Celery, settings: Settings, job) -> None:
+    """Queue the message of ``job`` on ``pipe`` (a Redis pipeline, typically the transaction that writes the
+    job's record): the bytes ``send_job`` would have kombu write (Celery's protocol 2 message from its own
+    ``create_task_message``, in kombu's Redis envelope: anonymous exchange, routing key = queue, priority
+    0, body in base64), but as one LPUSH beside the record instead of a publish of its own after it: no
+    round trip and no window between the record and its message. ``tests/service/test_job_store_runs.py``
+    checks it against what ``send_task`` writes."""
+    queue, name = queue_for(settings, job.options), task_for(job.kind)
+    msg = producer.amqp.create_task_message(job.id, name, [job.id], {}, argsrepr=repr([job.id]), kwargsrepr="{}",
+                                            ignore_result=None)  # as send_task leaves it
+    body = json.dumps(msg.body).encode()
+    envelope = {
+        "body": base64.b64encode(body).decode(), "content-encoding": "utf-8", "content-type": "application/json",
+        "headers": msg.headers,
+        "properties": {**msg.properties, "reply_to": producer.thread_oid, "delivery_mode": 2,
+                       "delivery_info": {"exchange": "", "routing_key": queue}, "priority": 0,
+                       "body_encoding": "base64", "delivery_tag": str(uuid.uuid4())},
+    }
+    pipe.lpush(broker_key(settings, queue), json.dumps(envelope))

@@ -321,10 +321,12 @@ class JobStore:
         return self.create_many([dict(job_id=job_id, kind=kind, options=options, inputs=inputs,
                                       batch_id=batch_id, principal=principal)])[0]
 
-    def create_many(self, specs: list[dict[str, Any]]) -> list[Job]:
+    def create_many(self, specs: list[dict[str, Any]], *, also=None) -> list[Job]:
         """Write new queued records (each spec: job_id, kind, options, inputs, batch_id?, principal?) in one
-        transaction, each also in the outbox until its message is known to be sent. The returned jobs
-        are built from what was written, not read back: a submit pays one round trip, not two."""
+        transaction. ``also(pipe, jobs)`` adds to that transaction (the jobs' messages, their batch: then
+        a record and its message exist together or not at all); without it, each job is also put in the
+        outbox until its message is known to be sent. The returned jobs are built from what was written,
+        not read back: a submit pays one round trip."""
         now = time.time()
         pipe = self.r.pipeline(transaction=True)
         jobs = []
@@ -340,9 +342,12 @@ class JobStore:
                 pipe.zadd(self.k("callbacks"), {job_id: now})
             pipe.hset(self.k("job", job_id), mapping=fields)
             pipe.sadd(self.k("status", QUEUED), job_id)
-            pipe.zadd(self.k("outbox"), {job_id: now})
+            if also is None:
+                pipe.zadd(self.k("outbox"), {job_id: now})
             pipe.zadd(self.k("owner", spec.get("principal", "")), {job_id: now})
             jobs.append(Job.from_hash(fields))
+        if also is not None:
+            also(pipe, jobs)
         pipe.execute()
         return jobs
 
@@ -530,8 +535,8 @@ class JobStore:
                     "return 0", 1, k, target_id)
 
     # --- batches ---------------------------------------------------------------------------------------
-    def create_batch(self, batch_id: str, job_ids: list[str], principal: str = "") -> None:
-        self.r.hset(self.k("batch", batch_id), mapping={
+    def create_batch(self, batch_id: str, job_ids: list[str], principal: str = "", pipe=None) -> None:
+        (pipe or self.r).hset(self.k("batch", batch_id), mapping={
             "id": batch_id, "created_at": str(time.time()), "jobs": json.dumps(job_ids), "principal": principal})
 
     def get_batch(self, batch_id: str) -> dict | None:

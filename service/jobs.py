@@ -9,7 +9,7 @@ from pathlib import Path
 from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNNING, STATUSES, SUCCEEDED,
                       TERMINAL, Job, new_id)
 from jobstore.callbacks import CallbackRefused, check_url, delivery
-from jobstore.queue import CORRESPOND_TASK, REGISTER_TASK
+from jobstore.queue import push_job, send_job
 
 from .errors import APIError, not_found
 from .schemas import BatchView, JobOptions, JobView
@@ -57,14 +57,6 @@ def get_job(state: ServiceState, job_id: str, principal: str | None = None) -> J
     return job
 
 
-def queue_for(settings, options: dict) -> str:
-    """The Celery queue a job goes to: the GPU workers' for ``device: cuda`` (when configured), else the
-    default one. Submissions asking for a GPU no one serves are refused first (:func:`check_device`)."""
-    if options.get("device") == "cuda" and settings.gpu_queue:
-        return settings.gpu_queue
-    return settings.queue
-
-
 def check_device(settings, options: JobOptions) -> None:
     if options.device == "cuda" and not settings.gpu_queue:
         raise APIError(422, "device_unavailable", "device 'cuda' asked for, but this service has no GPU queue "
@@ -93,16 +85,31 @@ def release_quota(state: ServiceState, principal: str, job_ids: list[str]) -> No
             log.warning("could not give back the quota of a refused submission", exc_info=True)
 
 
-def _enqueue(state: ServiceState, jobs: list[Job], upload_bytes: int = 0) -> None:
+def _write_jobs(state: ServiceState, specs: list[dict], upload_bytes: int,
+                batch: tuple[str | None, list[str], str] = (None, [], "")) -> list[Job]:
+    """The records of new jobs, their batch, their messages and the upload counter in one Redis
+    transaction: a worker can only take a message once its record exists, and a record never waits for a
+    message an API process died before sending (so it needs no outbox entry). One round trip, no Celery
+    publish (``jobstore.queue.push_job`` writes the message ``send_task`` would)."""
+    batch_id, ids, principal = batch
+
+    def also(pipe, jobs):
+        if batch_id:
+            state.store.create_batch(batch_id, ids, principal=principal, pipe=pipe)
+        for job in jobs:
+            push_job(pipe, state.producer, state.settings, job)
+        if upload_bytes:
+            state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
+
+    return state.store.create_many(specs, also=also)
+
+
+def _enqueue(state: ServiceState, jobs: list[Job]) -> None:
+    """Send the messages of recorded jobs through Celery and take them out of the outbox (the outbox
+    sweep's re-send of jobs recorded before their messages went into the same transaction)."""
     for job in jobs:
-        task = REGISTER_TASK if job.kind == KIND_REGISTER else CORRESPOND_TASK
-        # Task id = job id, so the broker's message and our record name the same thing.
-        state.producer.send_task(task, args=[job.id], task_id=job.id, queue=queue_for(state.settings, job.options))
-    pipe = state.redis.pipeline(transaction=False)  # one round trip for the bookkeeping after the send
-    state.store.outbox_done(*(job.id for job in jobs), pipe=pipe)
-    if upload_bytes:
-        state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
-    pipe.execute()
+        send_job(state.producer, state.settings, job)  # task id = job id: message and record name the same
+    state.store.outbox_done(*(job.id for job in jobs))
 
 
 def sweep_outbox(state: ServiceState, older_than_s: float = 60.0) -> list[str]:
@@ -205,10 +212,8 @@ def accept_register_uploads(state: ServiceState, files: list[UploadedFile], opti
 def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
                          options: JobOptions, principal: str, batch_id: str | None = None,
                          job_ids: list[str] | None = None, callback_url: str | None = None) -> list[Job]:
-    """Move validated uploads into their job folders, write the records, then enqueue.
-
-    The record exists before the message, so a worker never receives a job it cannot find.
-    """
+    """Move validated uploads into their job folders, then write the records, the batch and the messages
+    in one transaction (:func:`_write_jobs`)."""
     ids = job_ids or [new_id() for _ in files]
     try:
         specs = []
@@ -218,10 +223,7 @@ def create_register_jobs(state: ServiceState, files: list[UploadedFile], points:
                        "filename": f.filename}]
             specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.sent(),
                               inputs=inputs, batch_id=batch_id, principal=principal, callback_url=callback_url))
-        jobs = state.store.create_many(specs)
-        if batch_id:
-            state.store.create_batch(batch_id, ids, principal=principal)
-        _enqueue(state, jobs, upload_bytes=sum(f.size for f in files))
+        jobs = _write_jobs(state, specs, sum(f.size for f in files), batch=(batch_id, ids, principal))
     except BaseException:
         _undo(state, ids)
         raise
@@ -291,9 +293,9 @@ def _correspondence_job(state: ServiceState, sides: dict[str, UploadedFile | str
                        "points": inp.get("points"), "filename": inp.get("filename"),
                        "source_job": sides[slot] if isinstance(sides[slot], str) else None})
     try:
-        job = state.store.create(job_id, KIND_CORRESPONDENCE, options=options.sent(), inputs=inputs,
-                                 principal=principal)
-        _enqueue(state, [job], upload_bytes=sum(s.size for s in sides.values() if not isinstance(s, str)))
+        spec = dict(job_id=job_id, kind=KIND_CORRESPONDENCE, options=options.sent(), inputs=inputs,
+                    principal=principal)
+        job, = _write_jobs(state, [spec], sum(s.size for s in sides.values() if not isinstance(s, str)))
     except BaseException:
         _undo(state, [job_id])
         raise

@@ -187,3 +187,39 @@ def test_job_errors_carry_a_code_and_no_internal_text_or_paths():
     assert public_error(ScanError("empty", "nothing in /home/me/scan.ply"))[1] == "nothing in <path>"
     code, message = public_error(FileNotFoundError(2, "No such file", "/srv/data/jobs/abc/scan.ply"))
     assert code == "internal_error" and "/" not in message and "No such file" not in message
+
+
+def test_the_message_written_with_the_record_is_the_one_celery_sends(env, store):
+    """push_job (the message in the record's transaction) writes what send_task (Celery, kombu) writes, to
+    the same list: the same headers, properties and body, only the delivery tag differs; GPU jobs go to the
+    GPU queue's list."""
+    import base64
+    import json
+
+    from jobstore import Job
+    from jobstore.queue import broker_key, push_job, send_job
+
+    settings = env.settings(gpu_queue=env.prefix + "-gpu")
+    producer = make_producer(settings)
+    r = env.redis()
+
+    def decoded(queue):
+        (raw,) = r.lrange(broker_key(settings, queue), 0, -1)
+        r.delete(broker_key(settings, queue))
+        m = json.loads(raw)
+        m["body"] = json.loads(base64.b64decode(m["body"]))
+        assert m["properties"].pop("delivery_tag")
+        return m
+
+    for kind, options, queue in (("register", {}, settings.queue), ("correspondence", {}, settings.queue),
+                                 ("register", {"device": "cuda"}, settings.gpu_queue)):
+        job = Job.from_hash({"id": new_id(), "kind": kind, "status": QUEUED, "options": json.dumps(options),
+                             "created_at": "1", "updated_at": "1", "attempts": "0", "inputs": "[]", "progress": "{}"})
+        send_job(producer, settings, job)
+        sent = decoded(queue)
+        pipe = r.pipeline(transaction=True)
+        push_job(pipe, producer, settings, job)
+        pipe.execute()
+        assert decoded(queue) == sent
+        assert sent["headers"]["task"] == ("nficp.register" if kind == "register" else "nficp.correspond")
+        assert sent["body"][0] == [job.id] and sent["properties"]["delivery_info"]["routing_key"] == queue
