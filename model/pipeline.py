@@ -33,6 +33,7 @@ from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
 from model.synthetic import yaw_matrix
+from model.limb_search import search_limbs
 from model.template import vertex_segments
 from model.runtime import apply_thread_cap, resolve_device
 
@@ -114,6 +115,7 @@ class RegistrationOptions:
     label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
     free_restarts: bool = True  # each arm restart also gets the coarse pass without part labels
+    limb_search: bool = True  # also start from the fit with each limb turned to where the scan has it
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
@@ -391,9 +393,11 @@ def arms_restarted(params: BodyParams, abduction: float) -> BodyParams:
 def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
                          work_metric: np.ndarray, opts: RegistrationOptions,
                          timings: dict[str, float]) -> FitOutcome:
-    """Fit each template estimate; from the fit and (``opts.arm_restarts``) from the fit with its arms at
-    rest, run the part-constrained Chamfer; the start whose body then lies best on the scan (label-free
-    surface distance) gets the full refinement. The best estimate wins the same way.
+    """Fit each template estimate; from the fit, (``opts.arm_restarts``) from the fit with its arms at rest,
+    and (``opts.limb_search``) from the fit with its limbs turned by ``search_limbs``, run the coarse
+    Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``); in each family of starts
+    the one whose body then lies best on the scan (label-free surface distance) gets the full refinement,
+    and the final surface distance picks among them. The best estimate wins the same way.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
     elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
@@ -408,6 +412,14 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         target, labels = refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)
         starts = [("fit", fitted)] + ([(name, arms_restarted(fitted, a)) for name, a in ARM_STARTS.items()]
                                       if opts.arm_restarts else [])
+        search_record = None
+        if opts.limb_search:
+            searched, search_info = search_limbs(engine.body_model, fitted, target.to(engine.device),
+                                                 KINDS[opts.kind])
+            if search_info["moved"]:
+                starts.append(("limb_search", searched))
+            search_record = {"moved": search_info["moved"], "before_m": round(search_info["before"], 5),
+                             "after_m": round(search_info["after"], 5)}
         tried = []
         for start_name, start in starts:
             for free in (False, True) if opts.free_restarts and start_name != "fit" else (False,):
@@ -417,14 +429,17 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         by_start = {t[1]: round(t[0], 5) for t in tried}
         # The label-free passes minimise the very distance that ranks them, so they would always outrank the
         # part-constrained ones: the best of each family gets the full refinement and the final body decides.
-        families = [[t for t in tried if t[1].endswith("_free") == free] for free in (False, True)]
+        # The limb search's starts are a family of their own: a coarse pass from a searched limb can look
+        # better than it refines (realval), so they never displace the other families' best.
+        families = [[t for t in tried if t[1].endswith("_free") == free and not t[1].startswith("limb_search")]
+                    for free in (False, True)] + [[t for t in tried if t[1].startswith("limb_search")]]
         for _, start_name, params, part_info in [min(f, key=lambda t: t[0]) for f in families if f]:
             params, displacements, ref_info = stage_refine(engine, params, target, opts)
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
             score, coverage = surface_fit(verts, work_metric, opts.kind)
             scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
-                           "by_start": by_start})
+                           "by_start": by_start, "limb_search": search_record})
             if best is None or score < best[0]:
                 best = (score, FitOutcome(fitted, params, displacements, template_metric,
                                           {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),

@@ -100,7 +100,7 @@ def test_with_wrong_part_labels_the_label_free_restarts_compete_and_the_scan_cho
         v = body_vertices(engine, out.params)
         return float(np.linalg.norm(v[arms] - body.vertices[arms], axis=1).mean()), out
 
-    error, out = arm_error(RegistrationOptions(free_restarts=True))
+    error, out = arm_error(RegistrationOptions(free_restarts=True, limb_search=False))
     assert error < 0.03, (error, out.info)
     # the best part-constrained start and the best label-free one were both fully refined; the final
     # surface distance chose between them
@@ -108,6 +108,39 @@ def test_with_wrong_part_labels_the_label_free_restarts_compete_and_the_scan_cho
     assert len(finals) == 2 and sum(name.endswith("_free") for name in finals) == 1, finals
     assert out.info["refine_start"] == min(finals, key=finals.get)
     assert {"arms_at_rest_free", "arms_down_free", "arms_out_free"} <= set(out.info["hypotheses"][0]["by_start"])
+
+
+def test_a_leg_kicked_back_that_the_field_left_hanging_is_found_by_the_limb_search(engine):
+    # realval shape 10 (a child kicking, one leg stretched back at hip height): the field votes that leg's
+    # template points down beside the other one, and every Chamfer start keeps it there.
+    pose = torch.zeros(1, 69)
+    pose[0, 0:3] = torch.tensor([1.3, 0.0, 0.1])  # left hip: the leg kicked back
+    pose[0, 9:12] = torch.tensor([0.6, 0.0, 0.0])  # left knee, a little bent
+    truth = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([[0.0, 0.6, 0.0]]),
+                       transl=torch.tensor([[0.1, 0.0, -0.2]]), scale=torch.ones(1, 1))
+    verts = body_vertices(engine, truth)
+    body = SyntheticBody(np.zeros(10), pose[0].numpy(), np.array([0, 0.6, 0.0]), verts, engine.body_model.faces)
+    scan = make_scan(body, ScanOptions(num_points=6000, noise=0.002), np.random.default_rng(6))
+    pts, norm = normalize(scan.points)
+    tpl = engine.checkpoint.template
+    hanging = truth.detach()
+    hanging.body_pose[0, 0:12] = 0.0
+    voted = norm.apply(posed_vertices(engine.body_model, hanging).numpy()[tpl.indices])
+    labels = np.argmin(np.linalg.norm(verts[tpl.indices][None] - scan.points[:, None], axis=2), axis=1)
+    est = TemplateEstimate(points=voted, weights=None, yaw=0.0, losses=[0.0], point_labels=labels,
+                           point_offsets=np.zeros(len(pts)))
+    w = engine.body_model.smpl.lbs_weights.detach().cpu().numpy()
+    leg = np.flatnonzero(w[:, [4, 7, 10]].sum(1) > 0.5)  # below the left knee
+
+    def leg_error(opts):
+        out = stage_fit_and_refine(engine, [est], norm, norm.normalized_to_metres(pts), opts, {})
+        return float(np.linalg.norm(body_vertices(engine, out.params)[leg] - verts[leg], axis=1).mean()), out
+
+    without, _ = leg_error(RegistrationOptions(limb_search=False, arm_restarts=False))
+    found, out = leg_error(RegistrationOptions(arm_restarts=False))  # the arm restarts do not matter here
+    assert without > 0.15, without  # the fit's own start keeps the leg down
+    assert found < 0.04, (found, out.info)
+    assert out.info["refine_start"].startswith("limb_search")
 
 
 def test_a_retry_turns_the_scan_away_from_every_orientation_tried():

@@ -1,0 +1,59 @@
+"""The discrete limb search (model/limb_search.py): limbs the fit left where the scan has none are turned to
+where it has them. Synthetic bodies with known truth; the wrong start is put in by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from model.fitting import BodyParams, posed_vertices
+from model.limb_search import LIMBS, limb_candidates, search_limbs, sphere_directions
+
+
+def _params(pose: torch.Tensor) -> BodyParams:
+    return BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([[0.0, 0.9, 0.0]]),
+                      transl=torch.tensor([[0.05, 0.0, 0.1]]), scale=torch.ones(1, 1))
+
+
+def _chain_vertices(body_model, joints: tuple[int, ...]) -> np.ndarray:
+    w = body_model.smpl.lbs_weights.detach().cpu().numpy()
+    return np.flatnonzero(w[:, list(joints)].sum(1) > 0.5)
+
+
+def test_candidates_point_the_bone_everywhere_and_include_the_bends():
+    d0 = np.array([0.3, -0.9, 0.1])
+    root, middle = limb_candidates(d0, np.array([1.0, 0.0, 0.0]), directions=24, bends=(0.0, 1.5))
+    assert root.shape == middle.shape == (48, 3)
+    from scipy.spatial.transform import Rotation
+
+    turned = Rotation.from_rotvec(root[::2]).apply(d0 / np.linalg.norm(d0))
+    assert np.allclose(turned, sphere_directions(24), atol=1e-6)  # each candidate points the bone that way
+    assert np.allclose(np.linalg.norm(middle, axis=1), np.tile([0.0, 1.5], 24))
+
+
+def test_a_leg_kicked_back_and_an_arm_raised_are_found_from_a_body_standing_at_rest(body_model):
+    truth = torch.zeros(1, 69)
+    truth[0, 0:3] = torch.tensor([1.3, 0.0, 0.1])  # left hip: leg kicked back, near horizontal
+    truth[0, 9:12] = torch.tensor([0.8, 0.0, 0.0])  # left knee bent
+    truth[0, 16 * 3:16 * 3 + 3] = torch.tensor([0.0, 0.0, -1.8])  # right shoulder: arm raised
+    scan = posed_vertices(body_model, _params(truth))[::3]
+    start = _params(torch.zeros(1, 69))
+    found, info = search_limbs(body_model, start, scan, "both")
+    assert {"left_leg", "right_arm"} <= set(info["moved"])
+    assert info["after"] < 0.5 * info["before"]
+    leg = _chain_vertices(body_model, (4, 7, 10))  # below the left knee
+    arm = _chain_vertices(body_model, (19, 21, 23))  # right forearm and hand
+    want, got, was = (posed_vertices(body_model, p).numpy() for p in (_params(truth), found, start))
+    for idx in (leg, arm):
+        err = np.linalg.norm(got[idx] - want[idx], axis=1).mean()
+        assert err < 0.12 and err < 0.3 * np.linalg.norm(was[idx] - want[idx], axis=1).mean()
+
+
+def test_a_body_already_on_the_scan_keeps_its_limbs(body_model):
+    pose = torch.zeros(1, 69)
+    pose[0, 15 * 3 + 2], pose[0, 16 * 3 + 2] = 0.4, -0.4
+    params = _params(pose)
+    scan = posed_vertices(body_model, params)[::3]
+    found, info = search_limbs(body_model, params, scan, "both")
+    assert info["moved"] == [] and torch.equal(found.body_pose, params.body_pose)
+    assert len(LIMBS) == 4
