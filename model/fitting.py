@@ -210,8 +210,8 @@ def _nearest(query: torch.Tensor, ref: torch.Tensor, tree: cKDTree | None = None
     q = query.detach()
     if q.is_cuda:
         return _nearest_cdist(q, ref.detach(), chunk)
-    if tree is None:
-        tree = cKDTree(ref.detach().cpu().numpy())
+    if tree is None:  # built anew for every query: an unbalanced tree builds twice as fast, same answers
+        tree = cKDTree(ref.detach().cpu().numpy(), leafsize=32, balanced_tree=False, compact_nodes=False)
     _, idx = tree.query(q.cpu().numpy(), k=1)
     return torch.as_tensor(idx, dtype=torch.long, device=query.device)
 

@@ -422,7 +422,11 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                              "after_m": round(search_info["after"], 5)}
         tried = []
         for start_name, start in starts:
-            for free in (False, True) if opts.free_restarts and start_name != "fit" else (False,):
+            # the searched limbs are placed by distances alone, so their start gets the label-free pass only (its
+            # part-constrained pass won that family on 1 realval shape of 22)
+            passes = ((True,) if start_name == "limb_search" else
+                      (False, True) if opts.free_restarts and start_name != "fit" else (False,))
+            for free in passes:
                 params, info = stage_part_refine(engine, start, target, labels, opts, use_labels=not free)
                 score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
                 tried.append((score, start_name + ("_free" if free else ""), params, info))
