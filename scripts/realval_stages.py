@@ -121,7 +121,7 @@ def main() -> int:
                      "corr": stage_correspondences(reg, pts, tpl)}
         s2t = reg.correspondences.scan_to_template
         near = cKDTree(reg.vertices).query(pts[: len(idx)])[0]
-        row = {"shape": k, "seconds": round(dt, 1), "yaw": reg.metrics.get("yaw"),
+        row = {"shape": k, "seconds": round(dt, 1), "stage_seconds": reg.timings_s, "yaw": reg.metrics.get("yaw"),
                "scan_within_2cm_pct": round(float((near <= 0.02).mean() * 100), 1),
                "body_points_labelled_clutter_pct": round(float((s2t[: len(idx)] < 0).mean() * 100), 1)}
         if len(pts) > len(idx):
@@ -135,7 +135,9 @@ def main() -> int:
         print(json.dumps(row), flush=True)
     ks = list(shapes)
     summary = {"variant": a.variant, "shapes": len(ks), "checkpoint_id": engine.checkpoint_id,
-               "options": options, "seconds_per_scan_median": float(np.median([r["seconds"] for r in rows]))}
+               "options": options, "seconds_per_scan_median": float(np.median([r["seconds"] for r in rows])),
+               "stage_seconds_median": {st: float(np.median([r["stage_seconds"].get(st, 0.0) for r in rows]))
+                                        for st in rows[0]["stage_seconds"]}}
     for stage in STAGES:
         e = np.concatenate([pair_errors(shapes[x], shapes[y], stage) for x in ks for y in ks if x != y])
         summary[stage] = summarise(e)
