@@ -121,10 +121,12 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
                  limbs: tuple[Limb, ...] = LIMBS, directions: int = 48, bends: tuple[float, ...] = BENDS,
                  vertex_stride: int = 4, max_scan_points: int = 2000, cap: float = 0.3,
                  local_steps: tuple[float, ...] = (0.25, 0.12, 0.06), polish: int = 3,
+                 min_gain: float = 0.002,
                  seed: int = 0) -> tuple[BodyParams, dict]:
     """Greedy discrete search: for each limb in turn, the root/middle joint rotations among
-    ``limb_candidates`` (the current ones included) under which the limb best explains the scan (N, 3), metres (``limb_score``). Returns (params, info) with the score before and after and the limbs
-    that moved. Global orientation, shape and the other joints stay as they are."""
+    ``limb_candidates`` (the current ones included) under which the limb best explains the scan (N, 3),
+    metres (``limb_score``). Returns (params, info) with the score before and after and the limbs that moved. A limb moves only if that lowers the mean scan -> body distance by ``min_gain`` metres or more
+    (where the direction uses it). Global orientation, shape and the other joints stay as they are."""
     dev = params.device
     rng = np.random.default_rng(seed)
     scan = scan_points.detach().to(dev)
@@ -188,7 +190,14 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         start_score = float(scores[0])
         tops = [int(k) for k in np.argsort(scores)[:polish]]
         pose, final = min((polished(poses[k:k + 1].clone()) for k in tops), key=lambda t: t[1])
-        if final < start_score - 1e-6:
+        gain = np.inf
+        if direction in ("both", "scan_to_model"):
+            # a limb moves to explain scan points the body leaves unexplained, not merely to sit nearer to the
+            # scan: in a single-view scan a limb on the hidden side is far from every point and right there
+            explained = limb_score(posed(torch.cat([best.body_pose, pose]))[:, idx], scan, tree, rest_distance,
+                                   "scan_to_model", cap)
+            gain = float(explained[0] - explained[1])
+        if final < start_score - 1e-6 and gain >= min_gain:
             best.body_pose = pose
             moved.append(limb.name)
     after = whole(posed(best.body_pose))
