@@ -57,3 +57,19 @@ def test_a_body_already_on_the_scan_keeps_its_limbs(body_model):
     found, info = search_limbs(body_model, params, scan, "both")
     assert info["moved"] == [] and torch.equal(found.body_pose, params.body_pose)
     assert len(LIMBS) == 4
+
+
+def test_a_limb_the_scan_does_not_show_is_not_pulled_onto_the_scan(body_model):
+    # a single-view scan: the raised arm is on the hidden side. It is far from every scan point, so moving
+    # it onto the torso lowers the body -> scan distance, but it explains no scan point: it must stay.
+    pose = torch.zeros(1, 69)
+    pose[0, 16 * 3:16 * 3 + 3] = torch.tensor([0.0, 0.0, -1.8])  # right arm raised
+    params = _params(pose)
+    verts = posed_vertices(body_model, params)
+    arm = _chain_vertices(body_model, (17, 19, 21, 23))
+    seen = np.setdiff1d(np.arange(len(verts)), arm)[::3]
+    found, info = search_limbs(body_model, params, verts[seen], "both")
+    assert "right_arm" not in info["moved"]
+    assert torch.equal(found.body_pose[0, 48:51], pose[0, 48:51])
+    _, ungated = search_limbs(body_model, params, verts[seen], "both", min_gain=-np.inf)
+    assert "right_arm" in ungated["moved"]  # without the rule the arm would be pulled in
