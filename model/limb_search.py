@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from model.body_model import BodyModel
 from model.fitting import BodyParams, Skinner, _surface_indices
+from model.synthetic import _ELBOW_AXIS
 
 
 @dataclass(frozen=True)
@@ -33,13 +34,12 @@ class Limb:
 
 
 # SMPL joints: 1/2 hips, 4/5 knees, 16/17 shoulders, 18/19 elbows. The knee flexes about +x; the elbow about
-# the axis that swings the forearm forward from the rest A pose (the forearm hangs down and out).
-_S = 1.0 / np.sqrt(2.0)
+# the axis that swings the forearm forward from the rest A pose (``_ELBOW_AXIS``, keyed by body_pose row).
 LIMBS = (
     Limb("left_leg", 1, 4, (1.0, 0.0, 0.0)),
     Limb("right_leg", 2, 5, (1.0, 0.0, 0.0)),
-    Limb("left_arm", 16, 18, (-_S, -_S, 0.0)),
-    Limb("right_arm", 17, 19, (-_S, _S, 0.0)),
+    Limb("left_arm", 16, 18, tuple(float(x) for x in _ELBOW_AXIS[17])),
+    Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18])),
 )
 BENDS = (0.0, 1.0, 2.0)  # radians at the middle joint
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from model.body_model import NUM_BODY_POSE, BodyModel, read_smpl_arrays, DEFAULT_BODY_MODEL
 
@@ -156,7 +157,6 @@ class SyntheticBody:
 def tilted_orient(yaw: float, tilt: np.ndarray) -> np.ndarray:
     """(3,) rotation vector of a yaw about +Y applied after a tilt (rotation vector (tx, 0, tz), about the
     horizontal axes of the body's own frame): a person leaning or a scanner not levelled."""
-    from scipy.spatial.transform import Rotation
     return (Rotation.from_rotvec([0.0, yaw, 0.0]) * Rotation.from_rotvec(tilt)).as_rotvec()
 
 
@@ -188,7 +188,6 @@ def warp_body(body: SyntheticBody, rng: np.random.Generator, proportions: float 
     Per-axis scales of the body's own frame (log-normal, sd ``proportions``: wider, slimmer, deeper), then a
     smooth displacement field, a sum of ``bumps`` Gaussian blobs (radius 8-25 cm) each moving the surface by a
     random vector (sd ``amplitude`` metres). The field moves the body, so the template targets follow it."""
-    from scipy.spatial.transform import Rotation
     v = body.vertices.astype(np.float64)
     yaw = Rotation.from_rotvec(body.global_orient).as_matrix()  # the body's own frame (yaw, and any tilt)
     centre = v.mean(0)
