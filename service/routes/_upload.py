@@ -19,7 +19,7 @@ from ..uploads import parse_multipart
 
 # While a request is in flight its key is held for _RESERVE_S, renewed every third of that for as long
 # as the request takes (a slow upload included); once the job exists the key lasts a day.
-_RESERVE_S, _KEEP_S = 300, 86400
+_RESERVE_S, _KEEP_S = 30, 86400  # short and renewed while in flight: an API killed mid-upload frees the key in 30 s
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 

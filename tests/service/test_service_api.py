@@ -208,7 +208,9 @@ def test_idempotency_key_returns_the_same_job(client, env):
 
     # the principal of a request from the test client (what principal_of reads of it)
     caller = principal_of(SimpleNamespace(app=client.app, headers={}, client=SimpleNamespace(host="testclient")))
-    client.app.state.svc.store.reserve_idempotency(caller, "in-flight", "f" * 32, 300)
+    from service.routes._upload import _RESERVE_S  # the TTL of a reservation in flight
+
+    client.app.state.svc.store.reserve_idempotency(caller, "in-flight", "f" * 32, _RESERVE_S)
     for _ in range(2):
         r = submit(client, headers={"Idempotency-Key": "in-flight"})
         assert r.status_code == 409 and error_of(r)["code"] == "in_progress"
