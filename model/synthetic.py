@@ -93,6 +93,21 @@ KEY_POSES = {
                       j1=[-0.4, 0, 0.2], j2=[0.3, 0, -0.2], j4=[0.5, 0, 0]),
 }
 
+# Training-only key poses (``sample_poses(train_extras=True)``), added after the realval failures of session 12
+# (a leap, a bent-over kick, sitting on the floor leaning back, arms overhead); kept out of KEY_POSES so the
+# held-out sets and the pose prior's samples stay as they were.
+TRAIN_EXTRA_POSES = {
+    "leap": _pose(j1=[-1.5, 0, 0.2], j2=[0.5, 0, -0.1], j4=[0.3, 0, 0], j5=[0.8, 0, 0], j16=[-0.3, 0, 1.5],
+                  j17=[-0.3, 0, -1.5], j3=[-0.2, 0, 0]),
+    "bent_over": _pose(j1=[-1.2, 0, 0.1], j2=[-1.2, 0, -0.1], j3=[0.6, 0, 0], j6=[0.4, 0, 0], j9=[0.4, 0, 0],
+                       j12=[0.3, 0, 0], j16=[-0.8, 0, 0.2], j17=[-0.8, 0, -0.2]),
+    "bent_over_kick": _pose(j1=[-1.0, 0, 0.1], j2=[0.5, 0, -0.1], j5=[1.2, 0, 0], j3=[0.6, 0, 0], j6=[0.3, 0, 0],
+                            j16=[-1.0, 0, 0.4], j17=[-1.0, 0, -0.4]),
+    "floor_lean_back": _pose(j1=[-1.6, 0, 0.2], j2=[-1.6, 0, -0.2], j4=[0.2, 0, 0], j5=[0.2, 0, 0],
+                             j16=[0.7, 0, 0.4], j17=[0.7, 0, -0.4], j3=[-0.2, 0, 0]),
+    "arms_overhead": _pose(j16=[0, 0, 1.8], j17=[0, 0, -1.8], j13=[0, 0, 0.4], j14=[0, 0, -0.4]),
+}
+
 # Left/right joint pairs (SMPL indices 1..23) for mirroring a pose across the body's sagittal plane.
 _MIRROR_PAIRS = [(1, 2), (4, 5), (7, 8), (10, 11), (13, 14), (16, 17), (18, 19), (20, 21), (22, 23)]
 
@@ -107,10 +122,11 @@ def mirror_pose(pose: np.ndarray) -> np.ndarray:
     return p.reshape(-1)
 
 
-def sample_poses(n: int, rng: np.random.Generator) -> np.ndarray:
+def sample_poses(n: int, rng: np.random.Generator, train_extras: bool = False) -> np.ndarray:
     """(n, 69) body poses: 45% key poses with jitter, 20% blends of two key poses, 35% uniform within the
-    anatomical bounds (shrunk); half of them mirrored left <-> right, so asymmetric key poses come both ways."""
-    keys = np.stack(list(KEY_POSES.values()))
+    anatomical bounds (shrunk); half of them mirrored left <-> right, so asymmetric key poses come both ways.
+    ``train_extras`` adds ``TRAIN_EXTRA_POSES`` to the key poses (training data only)."""
+    keys = np.stack(list(KEY_POSES.values()) + (list(TRAIN_EXTRA_POSES.values()) if train_extras else []))
     poses = np.empty((n, NUM_BODY_POSE))
     for i in range(n):
         uniform = rng.uniform(POSE_LOW, POSE_HIGH)
@@ -166,7 +182,7 @@ def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: 
     also tilted about the horizontal axes by a Gaussian angle of that sd (no random draw when 0, so the
     held-out sets stay the same)."""
     betas = sample_betas(n, rng, split)
-    poses = sample_poses(n, rng)
+    poses = sample_poses(n, rng, train_extras=split == "train")
     yaws = rng.uniform(-np.pi, np.pi, size=n)
     orient = np.zeros((n, 3))
     orient[:, 1] = yaws

@@ -25,6 +25,29 @@ def test_poses_stay_within_anatomical_bounds_except_elbow_flexion():
     assert len(KEY_POSES) >= 6
 
 
+def test_training_extra_poses_reach_training_data_only():
+    from model.synthetic import TRAIN_EXTRA_POSES
+
+    extras = np.stack(list(TRAIN_EXTRA_POSES.values()))
+    not_elbow = np.ones(69, bool)
+    not_elbow[51:57] = False
+
+    def near_extra(poses):  # share of poses within jitter of an extra key pose (or its mirror)
+        from model.synthetic import mirror_pose
+        keys = np.concatenate([extras, np.stack([mirror_pose(p) for p in extras])])
+        d = np.abs(poses[:, None, not_elbow] - keys[None, :, not_elbow]).mean(2).min(1)
+        return (d < 0.02).mean()
+
+    # the held-out sampler (and the pose prior's samples) are unchanged: same draws as before
+    assert np.array_equal(sample_poses(40, np.random.default_rng(7)), sample_poses(40, np.random.default_rng(7),
+                                                                                    train_extras=False))
+    train = sample_poses(2000, np.random.default_rng(7), train_extras=True)
+    plain = sample_poses(2000, np.random.default_rng(7))
+    assert near_extra(train) > 0.04 > near_extra(plain) * 3
+    assert (train[:, not_elbow] >= POSE_LOW[not_elbow] - 1e-9).all()
+    assert (train[:, not_elbow] <= POSE_HIGH[not_elbow] + 1e-9).all()
+
+
 def test_scans_know_their_truth(body_model, rng):
     body = make_bodies(body_model, 1, rng)[0]
     clean = make_scan(body, ScanOptions(num_points=3000, noise=0.0), rng)
