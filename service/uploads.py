@@ -3,9 +3,10 @@ counted on the bytes actually received (413) and the type decided from the part'
 (415) before any of its data is stored. The filename is used for nothing else: files on disk are named
 by job id and type only. Validation of the content (``model.scan_io``) happens after the upload.
 
-Cost per upload, kept small because every submit pays it: each chunk uvicorn hands over (~256 KB) is
-written to an unbuffered file from a memoryview of the chunk (no copy of the upload in Python, not even
-into a write buffer), and the file is
+Cost per upload, kept small because every submit pays it: the body is read from the ASGI ``receive``
+and parsed by our own :class:`service.multipart.MultipartReader` (the delimiter found by ``bytes.find``
+on each chunk), each piece of a file part written to an unbuffered file from a memoryview of the chunk
+uvicorn handed over (no copy of the upload in Python, not even into a write buffer), and the file is
 then checked in place (``model.scan_io.check_scan_file``: a memory map, numpy views, no parse into
 float64), in the threadpool so the event loop keeps reading other uploads meanwhile.
 """
@@ -21,11 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import Request
-from python_multipart.multipart import MultipartParser, parse_options_header
 
 from jobstore.storage import SCAN_TYPES
 
 from .errors import APIError
+from .multipart import MultipartReader, boundary_of, parse_options_header
 
 MAX_TEXT_FIELD_BYTES = 64 * 1024
 MAX_JSON_BODY_BYTES = 64 * 1024
@@ -135,107 +136,115 @@ def display_name(filename: str | None) -> str | None:
     return "".join(c for c in name if c.isprintable())[:200] or None
 
 
+class _FormSink:
+    """Where :class:`~service.multipart.MultipartReader` puts a form's parts: file parts straight into
+    their files (from the reader's memoryviews: no copy in Python), text parts into bounded buffers, with
+    the caps and refusals of the upload routes."""
+
+    def __init__(self, form: ParsedForm, incoming: Path, file_fields: set[str], text_fields: set[str],
+                 max_files: int, max_file_bytes: int, digest):
+        self.form, self.incoming, self.digest = form, incoming, digest
+        self.file_fields, self.text_fields = file_fields, text_fields
+        self.max_files, self.max_file_bytes = max_files, max_file_bytes
+        self.texts: dict[str, bytearray] = {}
+        self.cur: UploadedFile | None = None
+        self.fh = None
+        self.text: bytearray | None = None
+        self.text_name = ""
+
+    def part_begin(self, headers: dict[str, bytes]) -> None:
+        _, disp = parse_options_header(headers.get("content-disposition", b""))
+        name = disp.get(b"name", b"").decode("utf-8", "replace")
+        filename = disp.get(b"filename")
+        if self.digest is not None:
+            self.digest.update(b"\0part\0" + name.encode() + (b"\0file" if filename is not None else b"\0text"))
+        if name in self.file_fields:
+            if filename is None:
+                raise APIError(400, "bad_request", f"field {name!r} must be a file")
+            if len(self.form.files) >= self.max_files:
+                raise APIError(413, "too_many_files", f"at most {self.max_files} files per request")
+            fname = filename.decode("utf-8", "replace")
+            ftype = file_type_from_name(fname)  # 415 before a byte of it is stored
+            up = UploadedFile(name, ftype, self.incoming / f"{secrets.token_hex(16)}.part",
+                              filename=display_name(fname))
+            self.form.files.append(up)
+            self.cur = up
+            self.fh = open(up.tmp_path, "wb", buffering=0)  # raw: each chunk goes to the kernel as is
+        elif name in self.text_fields and filename is None:
+            self.text_name = name
+            self.text = self.texts[name] = bytearray()
+        else:
+            raise APIError(400, "bad_request", f"unexpected form field {name!r}")
+
+    def part_data(self, data: memoryview) -> None:
+        up = self.cur
+        if up is not None:
+            up.size += len(data)
+            if up.size > self.max_file_bytes:
+                raise APIError(413, "too_large", f"{up.field} exceeds the limit of {self.max_file_bytes} bytes")
+            _write_all(self.fh, data)
+        elif self.text is not None:
+            if len(self.text) + len(data) > MAX_TEXT_FIELD_BYTES:
+                raise APIError(413, "too_large", f"field {self.text_name!r} is too long")
+            self.text += data
+        if self.digest is not None:
+            self.digest.update(data)
+
+    def part_end(self) -> None:
+        self.close()
+        self.cur = self.text = None
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
 async def parse_multipart(request: Request, *, incoming: Path, file_fields: set[str], text_fields: set[str],
                           max_files: int, max_file_bytes: int, max_total_bytes: int, keep_free_bytes: int = 0,
                           fingerprint: bool = False) -> ParsedForm:
     """Stream a multipart body to disk. ``keep_free_bytes``: refuse (507) an upload that would leave less
-    disk free than that; ``fingerprint``: hash the path, fields and file bytes into ``form.fingerprint``."""
-    ctype, params = parse_options_header(request.headers.get("content-type", ""))
-    if ctype != b"multipart/form-data" or not params.get(b"boundary"):
+    disk free than that; ``fingerprint``: hash the path, fields and file bytes into ``form.fingerprint``.
+
+    The body is read from the ASGI ``receive`` as it comes and counted: 413 once it passes
+    ``max_total_bytes`` (whatever Content-Length said), before the chunk over the limit is parsed, and
+    nothing more is read. Malformed multipart is 400, a body cut short before its closing boundary too."""
+    boundary = boundary_of(request.headers.get("content-type", ""))
+    if boundary is None:
         raise APIError(415, "unsupported_media_type", "send the scan as multipart/form-data")
     declared = _check_declared_length(request, max_total_bytes)
 
     incoming.mkdir(parents=True, exist_ok=True)
     check_free_disk(incoming, declared if declared is not None else max_file_bytes, keep_free_bytes)
     form = ParsedForm()
-    texts: dict[str, bytearray] = {}
     digest = hashlib.sha256(request.url.path.encode()) if fingerprint else None
-    state: dict = {"headers": {}, "hname": b"", "hvalue": b"", "cur": None, "fh": None, "text": None}
-
-    def on_part_begin():
-        state["headers"] = {}
-        state["cur"] = state["fh"] = state["text"] = None
-
-    def on_header_field(data, start, end):
-        state["hname"] += data[start:end]
-
-    def on_header_value(data, start, end):
-        state["hvalue"] += data[start:end]
-
-    def on_header_end():
-        state["headers"][state["hname"].decode("latin-1").lower()] = state["hvalue"]
-        state["hname"] = state["hvalue"] = b""
-
-    def on_headers_finished():
-        _, disp = parse_options_header(state["headers"].get("content-disposition", b""))
-        name = disp.get(b"name", b"").decode("utf-8", "replace")
-        filename = disp.get(b"filename")
-        if digest is not None:
-            digest.update(b"\0part\0" + name.encode() + (b"\0file" if filename is not None else b"\0text"))
-        if name in file_fields:
-            if filename is None:
-                raise APIError(400, "bad_request", f"field {name!r} must be a file")
-            if len(form.files) >= max_files:
-                raise APIError(413, "too_many_files", f"at most {max_files} files per request")
-            fname = filename.decode("utf-8", "replace")
-            ftype = file_type_from_name(fname)  # 415 before a byte of it is stored
-            up = UploadedFile(name, ftype, incoming / f"{secrets.token_hex(16)}.part",
-                              filename=display_name(fname))
-            form.files.append(up)
-            state["cur"] = up
-            state["fh"] = open(up.tmp_path, "wb", buffering=0)  # raw: each chunk goes to the kernel as is
-        elif name in text_fields and filename is None:
-            state["text"] = name
-            texts[name] = bytearray()
-        else:
-            raise APIError(400, "bad_request", f"unexpected form field {name!r}")
-
-    def on_part_data(data, start, end):
-        n = end - start
-        up = state["cur"]
-        if up is not None:
-            up.size += n
-            if up.size > max_file_bytes:
-                raise APIError(413, "too_large", f"{up.field} exceeds the limit of {max_file_bytes} bytes")
-            chunk = memoryview(data)[start:end]
-            _write_all(state["fh"], chunk)  # no copy of the chunk in Python
-            if digest is not None:
-                digest.update(chunk)
-        elif state["text"] is not None:
-            v = texts[state["text"]]
-            if len(v) + n > MAX_TEXT_FIELD_BYTES:
-                raise APIError(413, "too_large", f"field {state['text']!r} is too long")
-            v += memoryview(data)[start:end]
-            if digest is not None:
-                digest.update(memoryview(data)[start:end])
-
-    def on_part_end():
-        if state["fh"] is not None:
-            state["fh"].close()
-            state["fh"] = None
-
-    parser = MultipartParser(params[b"boundary"], callbacks={
-        "on_part_begin": on_part_begin, "on_part_data": on_part_data, "on_part_end": on_part_end,
-        "on_header_field": on_header_field, "on_header_value": on_header_value,
-        "on_header_end": on_header_end, "on_headers_finished": on_headers_finished,
-    })
+    sink = _FormSink(form, incoming, file_fields, text_fields, max_files, max_file_bytes, digest)
+    receive = request.receive
     try:
-        async for chunk in request.stream():
-            form.received += len(chunk)
-            if form.received > max_total_bytes:
-                raise APIError(413, "too_large", f"the request exceeds the limit of {max_total_bytes} bytes")
-            parser.write(chunk)
-        parser.finalize()
+        reader = MultipartReader(boundary, sink)
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # http.disconnect: the client went away mid-upload
+                raise APIError(400, "bad_request", "the request body ended early (the client disconnected)")
+            chunk = message.get("body", b"")
+            if chunk:
+                form.received += len(chunk)
+                if form.received > max_total_bytes:
+                    raise APIError(413, "too_large", f"the request exceeds the limit of {max_total_bytes} bytes")
+                reader.feed(chunk)
+            if not message.get("more_body", False):
+                break
+        reader.close()
     except APIError:
-        _close(state)
+        sink.close()
         form.discard()
         raise
     except Exception as e:  # malformed multipart of any kind is the client's fault
-        _close(state)
+        sink.close()
         form.discard()
         raise APIError(400, "bad_request", f"malformed multipart body: {str(e)[:300]}") from None
-    _close(state)
-    for name, raw in texts.items():
+    sink.close()
+    for name, raw in sink.texts.items():
         try:
             form.fields[name] = raw.decode("utf-8")
         except UnicodeDecodeError as e:
@@ -253,12 +262,6 @@ def _write_all(fh, view: memoryview) -> None:
         if not n:
             raise OSError("the upload could not be written to storage")
         view = view[n:]
-
-
-def _close(state: dict) -> None:
-    if state.get("fh") is not None:
-        state["fh"].close()
-        state["fh"] = None
 
 
 def parse_options(raw: str | None):
