@@ -42,6 +42,7 @@ LIMBS = (
     Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18])),
 )
 BENDS = (0.0, 1.0, 2.0)  # radians at the middle joint
+TWISTS = (0.0, np.pi / 2, np.pi, -np.pi / 2)  # about the bone, for the candidates aimed at the scan
 
 
 def sphere_directions(n: int) -> np.ndarray:
@@ -53,6 +54,23 @@ def sphere_directions(n: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), y, r * np.sin(phi)])
 
 
+def _aim(d0: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The rotation vector of the smallest turn taking unit ``d0`` (3,) onto unit ``d`` (3,)."""
+    axis = np.cross(d0, d)
+    s, c = np.linalg.norm(axis), float(np.dot(d0, d))
+    if s < 1e-8:  # parallel (no turn) or opposite (half a turn about any perpendicular)
+        perp = np.cross(d0, [1.0, 0.0, 0.0] if abs(d0[0]) < 0.9 else [0.0, 0.0, 1.0])
+        return np.zeros(3) if c > 0 else np.pi * perp / np.linalg.norm(perp)
+    return axis / s * np.arctan2(s, c)
+
+
+def _with_bends(roots: np.ndarray, bend_axis: np.ndarray, bends: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    axis = np.asarray(bend_axis, np.float64) / np.linalg.norm(bend_axis)
+    root = np.repeat(np.asarray(roots).reshape(-1, 3), len(bends), axis=0)
+    middle = np.tile(np.array([axis * b for b in bends]), (len(roots), 1))
+    return root, middle
+
+
 def limb_candidates(rest_direction: np.ndarray, bend_axis: np.ndarray, directions: int = 32,
                     bends: tuple[float, ...] = BENDS) -> tuple[np.ndarray, np.ndarray]:
     """Rotation vectors for a limb's root joint (C, 3) and middle joint (C, 3): every one of ``directions``
@@ -60,20 +78,78 @@ def limb_candidates(rest_direction: np.ndarray, bend_axis: np.ndarray, direction
     no twist, times every bend angle about ``bend_axis`` (3,). C = directions x len(bends)."""
     d0 = np.asarray(rest_direction, np.float64)
     d0 = d0 / np.linalg.norm(d0)
-    roots = []
-    for d in sphere_directions(directions):
-        axis = np.cross(d0, d)
-        s, c = np.linalg.norm(axis), float(np.dot(d0, d))
-        angle = np.arctan2(s, c)
-        if s < 1e-8:  # parallel (no turn) or opposite (half a turn about any perpendicular)
-            perp = np.cross(d0, [1.0, 0.0, 0.0] if abs(d0[0]) < 0.9 else [0.0, 0.0, 1.0])
-            roots.append(np.zeros(3) if c > 0 else np.pi * perp / np.linalg.norm(perp))
-        else:
-            roots.append(axis / s * angle)
-    axis = np.asarray(bend_axis, np.float64) / np.linalg.norm(bend_axis)
-    root = np.repeat(np.array(roots), len(bends), axis=0)
-    middle = np.tile(np.array([axis * b for b in bends]), (len(roots), 1))
-    return root, middle
+    return _with_bends(np.array([_aim(d0, d) for d in sphere_directions(directions)]), bend_axis, bends)
+
+
+def aimed_candidates(rest_direction: np.ndarray, bend_axis: np.ndarray, targets: np.ndarray,
+                     bends: tuple[float, ...] = BENDS, twists: tuple[float, ...] = TWISTS
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Like ``limb_candidates`` for the bone pointed along each unit ``targets`` (E, 3) (parent's frame), each
+    also twisted about its own axis by every angle of ``twists``: the rest limb is not straight (the elbow and
+    knee are a little bent), so where the rest of it goes depends on the twist. C = E x twists x bends."""
+    d0 = np.asarray(rest_direction, np.float64)
+    d0 = d0 / np.linalg.norm(d0)
+    roots = [(Rotation.from_rotvec(t * d) * Rotation.from_rotvec(_aim(d0, d))).as_rotvec()
+             for d in np.asarray(targets, np.float64).reshape(-1, 3) for t in twists]
+    return _with_bends(np.array(roots).reshape(-1, 3), bend_axis, bends)
+
+
+def directions_to_unexplained(root: np.ndarray, reach: float, scan: np.ndarray, rest_distance: np.ndarray,
+                              count: int = 3, unexplained: float = 0.08, min_points: int = 10) -> np.ndarray:
+    """(E <= count, 3) unit directions from a limb's root joint ``root`` (3,) to the scan points (N, 3) that
+    the rest of the body leaves unexplained (``rest_distance`` (N,) > ``unexplained`` metres) within
+    ``reach`` of it: their mean direction weighted by that distance (the farthest points are the surest
+    limb), then the directions farthest from those chosen (greedy). Empty when fewer than ``min_points``
+    such points.
+
+    The grid of ``limb_candidates`` is ~30 degrees apart, and a straight arm 12 degrees off its scan scores
+    worse than one laid along the torso; these point the bone at what the scan has there."""
+    offsets = np.asarray(scan, np.float64) - np.asarray(root, np.float64)
+    dist = np.linalg.norm(offsets, axis=1)
+    pick = (np.asarray(rest_distance) > unexplained) & (dist < reach) & (dist > 1e-6)
+    if pick.sum() < min_points:
+        return np.zeros((0, 3))
+    dirs = offsets[pick] / dist[pick, None]
+    mean = (dirs * np.asarray(rest_distance)[pick, None]).sum(0)
+    chosen = [mean / np.linalg.norm(mean)] if np.linalg.norm(mean) > 1e-6 else [dirs[0]]
+    while len(chosen) < min(count, len(dirs)):
+        gap = (dirs @ np.array(chosen).T).max(1)  # cosine to the nearest chosen direction
+        chosen.append(dirs[int(np.argmin(gap))])
+    return np.array(chosen)
+
+
+def parent_rotation(parents: np.ndarray, global_orient: np.ndarray, body_pose: np.ndarray,
+                    joint: int) -> Rotation:
+    """The world rotation of ``joint``'s parent: the product of the rotations (``global_orient`` (3,), then
+    ``body_pose`` (69,), rotation vectors) along the kinematic chain from the root."""
+    rotvecs = np.concatenate([np.asarray(global_orient, np.float64).reshape(1, 3),
+                              np.asarray(body_pose, np.float64).reshape(-1, 3)])
+    chain = []
+    j = int(parents[joint])
+    while j >= 0:
+        chain.append(j)
+        j = int(parents[j])
+    rot = Rotation.identity()
+    for j in reversed(chain):
+        rot = rot * Rotation.from_rotvec(rotvecs[j])
+    return rot
+
+
+def distinct_best(scores: np.ndarray, roots: np.ndarray, count: int, min_separation: float) -> np.ndarray:
+    """Indices of up to ``count`` of the lowest ``scores`` (C,) whose root rotations ``roots`` (C, 3) turn the
+    limb at least ``min_separation`` radians apart from each other (greedy, best first).
+
+    The plain best few are often one pose at three bends, or neighbours on the sphere: an arm laid along the
+    torso scores well on the scan it lies on, and the raised arm the scan has, a worse cell of the grid
+    away, would never be polished (a synthetic body with one arm straight up)."""
+    picked: list[int] = []
+    for k in np.argsort(scores, kind="stable"):
+        rot = Rotation.from_rotvec(roots[k])
+        if all((rot.inv() * Rotation.from_rotvec(roots[j])).magnitude() >= min_separation for j in picked):
+            picked.append(int(k))
+            if len(picked) == count:
+                break
+    return np.array(picked, dtype=np.int64)
 
 
 def limb_score(limb_verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree, rest_distance: np.ndarray,
@@ -120,13 +196,18 @@ def _rest_direction(skin: Skinner, betas: torch.Tensor, root: int, middle: int) 
 def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor, direction: str = "both",
                  limbs: tuple[Limb, ...] = LIMBS, directions: int = 48, bends: tuple[float, ...] = BENDS,
                  vertex_stride: int = 4, max_scan_points: int = 2000, cap: float = 0.3,
-                 local_steps: tuple[float, ...] = (0.25, 0.12, 0.06), polish: int = 3,
-                 min_gain: float = 0.002,
+                 local_steps: tuple[float, ...] = (0.25, 0.12, 0.06), polish: int = 4,
+                 min_separation: float = 0.6, min_gain: float = 0.002, open_distance: float = 0.03,
                  seed: int = 0) -> tuple[BodyParams, dict]:
-    """Greedy discrete search: for each limb in turn, the root/middle joint rotations among
-    ``limb_candidates`` (the current ones included) under which the limb best explains the scan (N, 3),
-    metres (``limb_score``). Returns (params, info) with the score before and after and the limbs that moved. A limb moves only if that lowers the mean scan -> body distance by ``min_gain`` metres or more
-    (where the direction uses it). Global orientation, shape and the other joints stay as they are."""
+    """Greedy discrete search: for each limb in turn, the root/middle joint rotations under which the limb
+    best explains the scan (N, 3), metres (``limb_score``; the limb's own term is measured against the scan
+    points more than ``open_distance`` from the rest of the body). Candidates: the current ones, the grid
+    (``limb_candidates``) and the bone aimed at the scan points the rest of the body leaves unexplained
+    (``directions_to_unexplained``, ``aimed_candidates``). The ``polish`` best whose root rotations are at
+    least ``min_separation`` radians apart (``distinct_best``) and the best of each aimed direction are
+    polished by a pattern search; the best of those that lower the mean scan -> body distance by
+    ``min_gain`` metres or more (where the direction uses it) is kept. Returns (params, info) with the score
+    before and after and the limbs that moved. Global orientation, shape and the other joints stay."""
     dev = params.device
     rng = np.random.default_rng(seed)
     scan = scan_points.detach().to(dev)
@@ -154,12 +235,17 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         return float(sum(parts))
 
     before = whole(posed(best.body_pose))
+    parents = body_model.smpl.parents.detach().cpu().numpy()
     moved = []
     for limb in limbs:
         members = limb_vertices(body_model, limb.root, surface)
         rest = np.setdiff1d(np.arange(len(surface)), members)
         current = posed(best.body_pose)[0]
         rest_distance = cKDTree(current[rest].cpu().numpy()).query(scan.cpu().numpy())[0]
+        # the limb is scored against the scan the rest of the body leaves open: an arm laid along the torso
+        # lies on scan points too, but on points the torso already explains (an arm raised in the scan)
+        open_points = scan.cpu().numpy()[rest_distance > open_distance]
+        open_tree = cKDTree(open_points) if len(open_points) >= 10 else tree
         idx = torch.as_tensor(members, device=dev)
         r, m = (limb.root - 1) * 3, (limb.middle - 1) * 3
         axis = np.array(limb.bend_axis) / np.linalg.norm(limb.bend_axis)
@@ -168,7 +254,7 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
             pose = pose0.repeat(len(root) + 1, 1)  # row 0: the pose it starts from
             pose[1:, r:r + 3] = torch.as_tensor(root, dtype=pose.dtype, device=dev)
             pose[1:, m:m + 3] = torch.as_tensor(middle, dtype=pose.dtype, device=dev)
-            return pose, limb_score(posed(pose)[:, idx], scan, tree, rest_distance, direction, cap)
+            return pose, limb_score(posed(pose)[:, idx], scan, open_tree, rest_distance, direction, cap)
 
         def polished(pose: torch.Tensor) -> tuple[torch.Tensor, float]:
             """Pattern search around one candidate (the grid is ~30 degrees apart and the score is steep)."""
@@ -185,20 +271,43 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
                 pose, score = poses[k:k + 1].clone(), float(scores[k])
             return pose, score
 
-        poses, scores = scored(*limb_candidates(_rest_direction(skin, best.betas, limb.root, limb.middle),
-                                                axis, directions, bends), best.body_pose)
+        with torch.no_grad():
+            joints = skin(best.betas, best.body_pose, best.global_orient, best.transl, best.scale)[1][0]
+        joints = joints.cpu().numpy().astype(np.float64)
+        end = int(np.flatnonzero(parents == limb.middle)[0])  # the wrist or the ankle
+        reach = 1.15 * (np.linalg.norm(joints[limb.middle] - joints[limb.root])
+                        + np.linalg.norm(joints[end] - joints[limb.middle]))
+        seen = directions_to_unexplained(joints[limb.root], reach, scan.cpu().numpy(), rest_distance)
+        to_parent = parent_rotation(parents, best.global_orient[0].cpu().numpy(), best.body_pose[0].cpu().numpy(),
+                                    limb.root).inv()
+        rest_dir = _rest_direction(skin, best.betas, limb.root, limb.middle)
+        grid_root, grid_middle = limb_candidates(rest_dir, axis, directions, bends)
+        aimed_root, aimed_middle = aimed_candidates(rest_dir, axis, to_parent.apply(seen), bends) if len(seen) \
+            else (np.zeros((0, 3)), np.zeros((0, 3)))
+        root_rv, middle_rv = np.concatenate([grid_root, aimed_root]), np.concatenate([grid_middle, aimed_middle])
+        poses, scores = scored(root_rv, middle_rv, best.body_pose)
         start_score = float(scores[0])
-        tops = [int(k) for k in np.argsort(scores)[:polish]]
-        pose, final = min((polished(poses[k:k + 1].clone()) for k in tops), key=lambda t: t[1])
-        gain = np.inf
-        if direction in ("both", "scan_to_model"):
+        tops = distinct_best(scores[1:], root_rv, polish, min_separation) + 1  # row 0 of poses is the start
+        # the best twist and bend of each direction towards the scan's unexplained points is polished too,
+        # however it ranks: a limb there is what the scan shows
+        per_aim = len(TWISTS) * len(bends)
+        aimed = scores[1 + len(grid_root):].reshape(-1, per_aim)
+        tops = np.union1d(tops, 1 + len(grid_root) + np.arange(len(aimed)) * per_aim + aimed.argmin(1))
+
+        def gain(pose: torch.Tensor) -> float:
             # a limb moves to explain scan points the body leaves unexplained, not merely to sit nearer to the
-            # scan: in a single-view scan a limb on the hidden side is far from every point and right there
+            # scan: in a single-view scan a limb on the hidden side is far from every point and right there,
+            # and an arm laid along the torso lies on the scan but leaves the scan's raised arm unexplained
+            if direction not in ("both", "scan_to_model"):
+                return np.inf
             explained = limb_score(posed(torch.cat([best.body_pose, pose]))[:, idx], scan, tree, rest_distance,
                                    "scan_to_model", cap)
-            gain = float(explained[0] - explained[1])
-        if final < start_score - 1e-6 and gain >= min_gain:
-            best.body_pose = pose
+            return float(explained[0] - explained[1])
+
+        found = [(final, pose) for pose, final in (polished(poses[k:k + 1].clone()) for k in tops)
+                 if final < start_score - 1e-6 and gain(pose) >= min_gain]
+        if found:
+            best.body_pose = min(found, key=lambda t: t[0])[1]
             moved.append(limb.name)
     after = whole(posed(best.body_pose))
     return best, {"before": before, "after": after, "moved": moved}

@@ -41,6 +41,22 @@ Progress = Callable[[str, float], None]
 TEMPLATE_POINTS = ("vote", "descent")
 HAND_JOINTS = (20, 21, 22, 23)  # SMPL wrists and hands
 KINDS = {"full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
+# Turns applied to the normalised scan (Y up) before the yaw, for bodies that are not upright: each maps the
+# named axis of the scan onto +Y, so a person lying, leaping or diving with the head along that axis reaches
+# the network head up. "upright" is the identity.
+TILTS = {
+    "upright": np.eye(3),
+    "x_up": np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),  # 90 deg about Z
+    "minus_x_up": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),  # -90 deg about Z
+    "z_up": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),  # -90 deg about X
+    "minus_z_up": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),  # 90 deg about X
+}
+
+
+def orientation_matrix(yaw: float, tilt: str = "upright") -> np.ndarray:
+    """(3, 3) the turn a scan's normalised points get before the network (``points @ R.T``): the tilt, then
+    the yaw about +Y."""
+    return yaw_matrix(yaw) @ TILTS[tilt]
 
 
 @dataclass
@@ -116,9 +132,11 @@ class RegistrationOptions:
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
     free_restarts: bool = True  # each arm restart also gets the coarse pass without part labels
     limb_search: bool = True  # also start from the fit with each limb turned to where the scan has it
+    limb_search_from: tuple[str, ...] = ("fit", "coarse")  # the fit; the coarse pass lying best on the scan
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
+    tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -235,12 +253,14 @@ class TemplateEstimate:
     losses: list[float] = field(default_factory=list)  # NF-ICP's eq. 6 before each step and after the last
     point_labels: np.ndarray | None = None  # (M,) template point nearest to each working point (eq. 5)
     point_offsets: np.ndarray | None = None  # (M,) that point's predicted offset norm (normalised units)
+    tilt: str = "upright"  # the TILTS entry applied before the yaw
 
 
 def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
-                 opts: RegistrationOptions, max_points: int = 2000) -> list[tuple[float, float]]:
-    """Which way to turn the scan before the network: ``(residual, yaw)`` for ``opts.screen_yaws`` turns
-    about +Y, best first.
+                 opts: RegistrationOptions, max_points: int = 2000, tilt: str = "upright",
+                 yaws: int | None = None) -> list[tuple[float, float]]:
+    """Which way to turn the scan before the network: ``(residual, yaw)`` for ``yaws`` (default
+    ``opts.screen_yaws``) turns about +Y after the ``tilt`` (``TILTS``), best first.
 
     The field was trained on every yaw, but it is not equally good at all of them: on real people it can
     mistake the arms' axis for the front-back one (realval shape 20). For each turn the pristine field votes
@@ -249,8 +269,9 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
     net = engine.checkpoint.network
     sub = points[:: max(1, len(points) // max_points)]
     out = []
-    for yaw in np.arange(opts.screen_yaws) * (2 * np.pi / opts.screen_yaws):
-        rot = yaw_matrix(yaw)
+    yaws = yaws or opts.screen_yaws
+    for yaw in np.arange(yaws) * (2 * np.pi / yaws):
+        rot = orientation_matrix(yaw, tilt)
         vote = vote_template_points(net, encode_scan(net, points @ rot.T), sub @ rot.T)
         target = torch.as_tensor(norm.normalized_to_metres(vote.points @ rot), dtype=torch.float32,
                                  device=engine.device)
@@ -270,18 +291,20 @@ def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float
     return None
 
 
-def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: RegistrationOptions) -> TemplateEstimate:
-    """NF-ICP on the scan turned by ``yaw``, then the 690 points by voting (default) or vertex descent."""
-    rot = yaw_matrix(yaw)
+def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: RegistrationOptions,
+                   tilt: str = "upright") -> TemplateEstimate:
+    """NF-ICP on the scan turned by ``tilt`` then ``yaw`` (``orientation_matrix``), then the 690 points by
+    voting (default) or vertex descent, turned back to the scan's frame."""
+    rot = orientation_matrix(yaw, tilt)
     turned = points @ rot.T
     refined = stage_nficp(engine, turned, opts)
     if opts.template_points == "vote":
         vote = vote_template_points(refined.network, refined.feats, turned,
                                     segments=engine.checkpoint.template.segments)
         return TemplateEstimate(vote.points @ rot, vote.confidence, yaw, refined.losses, vote.labels,
-                                vote.min_offset)
+                                vote.min_offset, tilt)
     best = stage_descent(engine, refined, turned, opts)[0][1]
-    return TemplateEstimate(best.points @ rot, None, yaw, refined.losses)
+    return TemplateEstimate(best.points @ rot, None, yaw, refined.losses, tilt=tilt)
 
 
 def stage_fit(engine: Engine, points_metric: np.ndarray,
@@ -412,24 +435,33 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         target, labels = refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)
         starts = [("fit", fitted)] + ([(name, arms_restarted(fitted, a)) for name, a in ARM_STARTS.items()]
                                       if opts.arm_restarts else [])
-        search_record = None
-        if opts.limb_search:
-            searched, search_info = search_limbs(engine.body_model, fitted, target.to(engine.device),
-                                                 KINDS[opts.kind])
-            if search_info["moved"]:
-                starts.append(("limb_search", searched))
-            search_record = {"moved": search_info["moved"], "before_m": round(search_info["before"], 5),
-                             "after_m": round(search_info["after"], 5)}
         tried = []
+
+        def coarse(start_name: str, start: BodyParams, free: bool) -> None:
+            params, info = stage_part_refine(engine, start, target, labels, opts, use_labels=not free)
+            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
+            tried.append((score, start_name + ("_free" if free else ""), params, info))
+
         for start_name, start in starts:
-            # the searched limbs are placed by distances alone, so their start gets the label-free pass only (its
-            # part-constrained pass won that family on 1 realval shape of 22)
-            passes = ((True,) if start_name == "limb_search" else
-                      (False, True) if opts.free_restarts and start_name != "fit" else (False,))
-            for free in passes:
-                params, info = stage_part_refine(engine, start, target, labels, opts, use_labels=not free)
-                score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
-                tried.append((score, start_name + ("_free" if free else ""), params, info))
+            for free in (False, True) if opts.free_restarts and start_name != "fit" else (False,):
+                coarse(start_name, start, free)
+        search_record = {}
+        if opts.limb_search:
+            # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
+            # joint, so the torso under it must be where the scan's is, and the coarse passes place the torso
+            # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
+            # shape 10's kicked leg, found from the fit only)
+            bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
+            for base_name in opts.limb_search_from:
+                searched, search_info = search_limbs(engine.body_model, bases[base_name],
+                                                     target.to(engine.device), KINDS[opts.kind])
+                if search_info["moved"]:
+                    # placed by distances alone, so only the label-free pass (its part-constrained pass won that
+                    # family on 1 realval shape of 22)
+                    coarse(f"limb_search_{base_name}", searched, True)
+                search_record[base_name] = {"moved": search_info["moved"],
+                                            "before_m": round(search_info["before"], 5),
+                                            "after_m": round(search_info["after"], 5)}
         by_start = {t[1]: round(t[0], 5) for t in tried}
         # The label-free passes minimise the very distance that ranks them, so they would always outrank the
         # part-constrained ones: the best of each family gets the full refinement and the final body decides.
@@ -442,12 +474,13 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
             score, coverage = surface_fit(verts, work_metric, opts.kind)
-            scores.append({"yaw": round(est.yaw, 3), "start": start_name, "surface_distance_m": round(score, 5),
-                           "by_start": by_start, "limb_search": search_record})
+            scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "start": start_name,
+                           "surface_distance_m": round(score, 5), "by_start": by_start, "limb_search": search_record})
             if best is None or score < best[0]:
                 best = (score, FitOutcome(fitted, params, displacements, template_metric,
-                                          {"yaw": est.yaw, "refine_start": start_name, "fit": _json_safe(fit_info),
-                                           "refine": _json_safe(ref_info)}, score, coverage))
+                                          {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
+                                           "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
+                                          score, coverage))
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
     best[1].info["hypotheses"] = scores
     return best[1]
@@ -516,6 +549,22 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts)], norm, work_metric,
                                      opts, timings)
         retries.append({"yaw": round(yaw, 3), "coverage": round(retry.coverage, 4),
+                        "surface_distance_m": round(retry.surface_distance, 5)})
+        if retry.surface_distance < outcome.surface_distance:
+            outcome = retry
+    if outcome.coverage < opts.retry_coverage and opts.tilt_retry:
+        # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
+        # scan laid on each side (half the yaws each) and fit the best-ranked tilted orientation.
+        progress("retry", 0.80)
+        t0 = time.perf_counter()
+        tilted = sorted((r, y, t) for t in TILTS if t != "upright"
+                        for r, y in stage_orient(engine, pts_norm, norm, opts, tilt=t,
+                                                 yaws=max(1, opts.screen_yaws // 2)))
+        timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
+        _, yaw, tilt = tilted[0]
+        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts, tilt)], norm,
+                                     work_metric, opts, timings)
+        retries.append({"yaw": round(yaw, 3), "tilt": tilt, "coverage": round(retry.coverage, 4),
                         "surface_distance_m": round(retry.surface_distance, 5)})
         if retry.surface_distance < outcome.surface_distance:
             outcome = retry

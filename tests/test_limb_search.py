@@ -73,3 +73,43 @@ def test_a_limb_the_scan_does_not_show_is_not_pulled_onto_the_scan(body_model):
     assert torch.equal(found.body_pose[0, 48:51], pose[0, 48:51])
     _, ungated = search_limbs(body_model, params, verts[seen], "both", min_gain=-np.inf)
     assert "right_arm" in ungated["moved"]  # without the rule the arm would be pulled in
+
+
+def test_an_arm_raised_straight_up_is_found_though_an_arm_along_the_torso_lies_on_the_scan_too(body_model):
+    # realval shape 36 (one arm straight up): on the 48-direction grid the nearest candidate is 12 degrees
+    # off and scores worse than the arm laid along the torso, which lies on scan points as well. The
+    # candidates aimed at the scan points the rest of the body leaves open, scored on those points, find it.
+    truth = torch.zeros(1, 69)
+    truth[0, 15 * 3 + 2], truth[0, 12 * 3 + 2], truth[0, 16 * 3 + 2] = 2.3, 0.3, -0.4  # left arm up
+    truth[0, 0:3], truth[0, 3:6] = torch.tensor([0.0, 0.0, 0.25]), torch.tensor([0.0, 0.0, -0.25])
+    scan = posed_vertices(body_model, _params(truth))[::3]
+    arm = _chain_vertices(body_model, (18, 20, 22))  # left forearm and hand
+    want = posed_vertices(body_model, _params(truth)).numpy()
+    for lowered in (0.0, -0.5):  # the rest A pose; the arm down along the body
+        start_pose = truth.clone()
+        start_pose[0, 45:48] = torch.tensor([0.0, 0.0, lowered])
+        found, info = search_limbs(body_model, _params(start_pose), scan, "both")
+        assert "left_arm" in info["moved"], info
+        err = np.linalg.norm(posed_vertices(body_model, found).numpy()[arm] - want[arm], axis=1).mean()
+        assert err < 0.08, (lowered, err)
+
+
+def test_parent_rotation_turns_a_rest_bone_as_the_posed_skeleton_does(body_model):
+    from scipy.spatial.transform import Rotation
+
+    from model.fitting import Skinner
+    from model.limb_search import parent_rotation
+
+    rng = np.random.default_rng(2)
+    pose = torch.as_tensor(rng.uniform(-0.5, 0.5, (1, 69)), dtype=torch.float32)
+    params = _params(pose)
+    skin = Skinner(body_model)
+    with torch.no_grad():
+        rest = skin(params.betas, torch.zeros(1, 69), torch.zeros(1, 3), torch.zeros(1, 3), torch.ones(1, 1))[1][0]
+        posed = skin(**params.as_kwargs())[1][0]
+    parents = body_model.smpl.parents.numpy()
+    for root, middle in ((16, 18), (2, 5)):  # left shoulder -> elbow, right hip -> knee
+        world = parent_rotation(parents, params.global_orient[0].numpy(), pose[0].numpy(), root)
+        own = Rotation.from_rotvec(pose[0, (root - 1) * 3:root * 3].numpy())
+        bone = (world * own).apply((rest[middle] - rest[root]).numpy())
+        np.testing.assert_allclose(bone, (posed[middle] - posed[root]).numpy(), atol=1e-4)

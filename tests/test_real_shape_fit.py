@@ -8,9 +8,9 @@ import numpy as np
 import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
-from model.pipeline import (RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
-                            stage_fit_and_refine)
-from model.scan_io import normalize
+from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
+                            orientation_matrix, register_scan, stage_fit_and_refine)
+from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan
 
 ARM_CHAIN = (18, 19, 20, 21, 22, 23)  # elbows, wrists, hands
@@ -71,7 +71,7 @@ def test_an_a_pose_body_whose_hands_were_voted_onto_the_chest_is_fitted_with_its
         v = body_vertices(engine, out.params)
         return float(np.linalg.norm(v[arms] - body.vertices[arms], axis=1).mean()), out
 
-    plain, _ = arm_error(RegistrationOptions(arm_restarts=False, part_refine_iters=0))
+    plain, _ = arm_error(RegistrationOptions(arm_restarts=False, part_refine_iters=0, limb_search=False))
     guarded, out = arm_error(RegistrationOptions())
     assert plain > 0.10, plain  # the plain fit and Chamfer keep the arms folded
     assert guarded < 0.04, (guarded, out.info)
@@ -151,3 +151,37 @@ def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
     assert next_distinct_yaw(ranked, [np.pi, 0.0]) is None  # nothing left a quarter turn from both
     assert next_distinct_yaw(ranked, [np.pi], separation=np.pi / 8) == 1.25 * np.pi
     assert next_distinct_yaw([0.1], [2 * np.pi - 0.1], separation=0.5) is None  # distance wraps around
+
+
+def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
+    axes = {"upright": [0, 1, 0], "x_up": [1, 0, 0], "minus_x_up": [-1, 0, 0], "z_up": [0, 0, 1],
+            "minus_z_up": [0, 0, -1]}
+    assert set(axes) == set(TILTS)
+    for name, axis in axes.items():
+        rot = orientation_matrix(0.0, name)
+        np.testing.assert_allclose(rot @ np.array(axis, float), [0, 1, 0], atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(rot), 1.0)
+    # the yaw comes after the tilt: it turns about the scan's new up axis and leaves it up
+    rot = orientation_matrix(0.7, "z_up")
+    np.testing.assert_allclose(rot @ np.array([0, 0, 1.0]), [0, 1, 0], atol=1e-12)
+
+
+def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
+    # A body lying on its back, scanned with +Y up: no turn about +Y stands it up for the network (realval
+    # shape 32, a leap with the torso near horizontal, failed the same way). The upright orientations cover
+    # little of the scan, so the retry lays the scan on its sides and keeps the tilt that fits.
+    pose = torch.zeros(1, 69)
+    pose[0, 0:3], pose[0, 3:6] = torch.tensor([-0.5, 0.0, 0.2]), torch.tensor([0.4, 0.0, -0.2])  # legs apart
+    orient = [-np.pi / 2, 0.0, 0.0]  # head towards -Z
+    truth = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([orient]),
+                       transl=torch.tensor([[0.1, 0.0, -0.2]]), scale=torch.ones(1, 1))
+    verts = body_vertices(engine, truth)
+    body = SyntheticBody(np.zeros(10), pose[0].numpy(), np.array(orient), verts, engine.body_model.faces)
+    points = make_scan(body, ScanOptions(num_points=8000, noise=0.002), np.random.default_rng(6)).points
+    scan = Scan(points=points, faces=None, normals=None, file_type="ply")
+    quick = dict(screen_yaws=4, max_retries=0, arm_restarts=False, limb_search=False)
+    reg = register_scan(engine, scan, RegistrationOptions(**quick))
+    error = np.linalg.norm(reg.vertices - verts, axis=1).mean()
+    assert reg.metrics["tilt"] == "minus_z_up", reg.metrics.get("retries")
+    assert error < 0.03, (error, reg.metrics.get("retries"))  # upright only (tilt_retry=False): 0.77 m
