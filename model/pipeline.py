@@ -136,7 +136,8 @@ class RegistrationOptions:
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
-    tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS)
+    tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
+    # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -452,7 +453,9 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
             # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
             # shape 10's kicked leg, found from the fit only)
             bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
-            for base_name in opts.limb_search_from:
+            if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
+                bases.pop("coarse")
+            for base_name in (b for b in opts.limb_search_from if b in bases):
                 searched, search_info = search_limbs(engine.body_model, bases[base_name],
                                                      target.to(engine.device), KINDS[opts.kind])
                 if search_info["moved"]:
@@ -552,7 +555,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
                         "surface_distance_m": round(retry.surface_distance, 5)})
         if retry.surface_distance < outcome.surface_distance:
             outcome = retry
-    if outcome.coverage < opts.retry_coverage and opts.tilt_retry:
+    if outcome.coverage < opts.retry_coverage and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each) and fit the best-ranked tilted orientation.
         progress("retry", 0.80)
