@@ -541,6 +541,15 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings)
     tried = [est.yaw for est in estimates]
     retries = []
+
+    def better_of(outcome: FitOutcome, yaw: float, tilt: str = "upright") -> FitOutcome:
+        """Estimate, fit and refine at one more orientation; the better surface wins."""
+        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts, tilt)], norm,
+                                     work_metric, opts, timings)
+        retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
+                        "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
+        return retry if retry.surface_distance < outcome.surface_distance else outcome
+
     while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
         # A poor fit is often a wrong orientation (the screening can rank a yaw and its neighbour first, and
         # the person's back as their front): try the best-ranked yaw far from every one tried, keep the better.
@@ -549,12 +558,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
             break
         progress("retry", 0.70)
         tried.append(yaw)
-        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts)], norm, work_metric,
-                                     opts, timings)
-        retries.append({"yaw": round(yaw, 3), "coverage": round(retry.coverage, 4),
-                        "surface_distance_m": round(retry.surface_distance, 5)})
-        if retry.surface_distance < outcome.surface_distance:
-            outcome = retry
+        outcome = better_of(outcome, yaw)
     if outcome.coverage < opts.retry_coverage and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each) and fit the best-ranked tilted orientation.
@@ -565,12 +569,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
                                                  yaws=max(1, opts.screen_yaws // 2)))
         timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
         _, yaw, tilt = tilted[0]
-        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts, tilt)], norm,
-                                     work_metric, opts, timings)
-        retries.append({"yaw": round(yaw, 3), "tilt": tilt, "coverage": round(retry.coverage, 4),
-                        "surface_distance_m": round(retry.surface_distance, 5)})
-        if retry.surface_distance < outcome.surface_distance:
-            outcome = retry
+        outcome = better_of(outcome, yaw, tilt)
     if retries:
         metrics["retries"] = retries
     metrics.update(outcome.info)
