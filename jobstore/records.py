@@ -17,8 +17,8 @@ Layout, all under ``<prefix>:``:
 - ``callbacks``            sorted set: jobs with a ``callback_url`` whose callback is not delivered yet, by
                            when to look at them next (``jobstore.callbacks``)
 - ``unfinished:<principal>`` sorted set: the slots of one principal's cap on unfinished jobs, by when each
-                           was taken: a job id, reserved by one Lua script (count and reserve at once) before
-                           its upload is validated, so concurrent submissions never pass the cap together
+                           was taken: a job id, taken by the Lua script that writes the job's record (count,
+                           reserve and write at once), so concurrent submissions never pass the cap together
 
 Status changes go through Lua scripts so the hash and the status sets never disagree, and so a
 transition only happens from the states it is allowed from (a canceled job is never marked succeeded).
@@ -149,33 +149,61 @@ redis.call('ZADD', KEYS[5], ARGV[1], ARGV[4])
 return 'requeued'
 """
 
-# Reserve slots of a principal's cap on unfinished jobs, atomically. KEYS[1] the principal's unfinished
-# zset; ARGV[1] the job-hash key prefix, ARGV[2] the cap, ARGV[3] now, ARGV[4] how long a reservation
-# without a record lives, ARGV[5..] the new job ids. When they do not fit, entries that no longer count are
-# dropped first: jobs that ended, and ids with no record that are older than a reservation lives (a
-# submit that died, or a job deleted since). Returns {1, count before} or {0, count}.
-_RESERVE = """
-local key, prefix, cap, now, ttl = KEYS[1], ARGV[1], tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4])
-local n_new = #ARGV - 4
-local count = redis.call('ZCARD', key)
-if count + n_new > cap then
-  local entries = redis.call('ZRANGE', key, 0, -1, 'WITHSCORES')
-  for i = 1, #entries, 2 do
-    local id, taken = entries[i], tonumber(entries[i + 1])
-    local status = redis.call('HGET', prefix .. id, 'status')
-    if status == 'succeeded' or status == 'failed' or status == 'canceled' or (not status and taken < now - ttl) then
-      redis.call('ZREM', key, id)
-      count = count - 1
+# Take slots of a principal's cap on unfinished jobs (shared by the scripts below): ``key`` the principal's
+# unfinished zset, ``prefix`` the job-hash key prefix, ``ids`` the new job ids (a batch takes all or none).
+# When they do not fit, entries that no longer count are dropped first: jobs that ended, and ids with no
+# record that are older than a reservation lives (a job deleted since, or a submit that died). Returns
+# {1, count before} or {0, count}.
+_LUA_RESERVE = """
+local function reserve(key, prefix, cap, now, ttl, ids)
+  local count = redis.call('ZCARD', key)
+  if count + #ids > cap then
+    local entries = redis.call('ZRANGE', key, 0, -1, 'WITHSCORES')
+    for i = 1, #entries, 2 do
+      local id, taken = entries[i], tonumber(entries[i + 1])
+      local status = redis.call('HGET', prefix .. id, 'status')
+      if status == 'succeeded' or status == 'failed' or status == 'canceled' or (not status and taken < now - ttl) then
+        redis.call('ZREM', key, id)
+        count = count - 1
+      end
     end
+    if count + #ids > cap then return {0, count} end
   end
-  if count + n_new > cap then return {0, count} end
+  for _, id in ipairs(ids) do redis.call('ZADD', key, now, id) end
+  return {1, count}
 end
-for i = 5, #ARGV do redis.call('ZADD', key, now, ARGV[i]) end
-return {1, count}
 """
 
-#: Seconds a slot reserved for a submission stays counted without a job record (the upload is validated
-#: meanwhile; an API that died in between leaves it): past that, a full key drops it.
+# Reserve slots alone. KEYS[1] the principal's unfinished zset; ARGV[1] the job-hash key prefix, ARGV[2] the
+# cap, ARGV[3] now, ARGV[4] how long a reservation without a record lives, ARGV[5..] the new job ids.
+_RESERVE = _LUA_RESERVE + """
+return reserve(KEYS[1], ARGV[1], tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4]), {unpack(ARGV, 5)})
+"""
+
+# Write new jobs (their records and whatever goes with them: messages, batch, counters), taking their
+# slots of a cap first when one is given: the slots and the records exist together or not at all, in one
+# round trip. KEYS[1] the principal's unfinished zset ('' = no cap); ARGV[1..4] as _RESERVE's (cap, now and
+# lifetime ignored without a cap), ARGV[5] the number n of new job ids, ARGV[6..5+n] the ids, then the writes,
+# each as its number of words and its words (``HSET key field value ...``). Returns {1, count before} or
+# {0, count} (nothing written).
+_COMMIT = _LUA_RESERVE + """
+local n = tonumber(ARGV[5])
+local verdict = {1, 0}
+if KEYS[1] ~= '' then
+  verdict = reserve(KEYS[1], ARGV[1], tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4]), {unpack(ARGV, 6, 5 + n)})
+  if verdict[1] == 0 then return verdict end
+end
+local i = 6 + n
+while i <= #ARGV do
+  local words = tonumber(ARGV[i])
+  redis.call(unpack(ARGV, i + 1, i + words))
+  i = i + 1 + words
+end
+return verdict
+"""
+
+#: Seconds a slot taken by :meth:`JobStore.reserve_unfinished` stays counted without a job record: past
+#: that, a full key drops it (a submit takes its slots with its records, see :meth:`JobStore.create_many`).
 RESERVATION_TTL_S = 900
 
 # Set fields of a job only if its record exists (HSET alone would create a hash without an id).
@@ -184,6 +212,14 @@ if redis.call('HEXISTS', KEYS[1], 'id') == 0 then return 0 end
 redis.call('HSET', KEYS[1], unpack(ARGV))
 return 1
 """
+
+
+class CapReached(Exception):
+    """New jobs did not fit their principal's cap on unfinished jobs (``count``: how many it has)."""
+
+    def __init__(self, count: int):
+        super().__init__(f"{count} unfinished jobs")
+        self.count = count
 
 
 def new_id() -> str:
@@ -303,6 +339,7 @@ class JobStore:
         self._reap = self.r.register_script(_REAP)
         self._update = self.r.register_script(_UPDATE)
         self._reserve = self.r.register_script(_RESERVE)
+        self._commit = self.r.register_script(_COMMIT)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "nficp") -> "JobStore":
@@ -321,14 +358,16 @@ class JobStore:
         return self.create_many([dict(job_id=job_id, kind=kind, options=options, inputs=inputs,
                                       batch_id=batch_id, principal=principal)])[0]
 
-    def create_many(self, specs: list[dict[str, Any]], *, also=None) -> list[Job]:
+    def create_many(self, specs: list[dict[str, Any]], *, also=None, cap: int = 0) -> list[Job]:
         """Write new queued records (each spec: job_id, kind, options, inputs, batch_id?, principal?) in one
-        transaction. ``also(pipe, jobs)`` adds to that transaction (the jobs' messages, their batch: then
-        a record and its message exist together or not at all); without it, each job is also put in the
-        outbox until its message is known to be sent. The returned jobs are built from what was written,
-        not read back: a submit pays one round trip."""
+        atomic step, one round trip. ``also(pipe, jobs)`` adds writes to that step (the jobs' messages, their
+        batch: then a record and its message exist together or not at all); without it, each job is also put
+        in the outbox until its message is known to be sent. ``cap`` > 0: the jobs take slots of their
+        principal's cap on unfinished jobs in the same step (the first spec's principal; all or none), and
+        :class:`CapReached` is raised, with nothing written, when they do not fit. The returned jobs are
+        built from what was written, not read back."""
         now = time.time()
-        pipe = self.r.pipeline(transaction=True)
+        pipe = self.r.pipeline(transaction=False)  # only collects the writes: they go in one script below
         jobs = []
         for spec in specs:
             job_id = spec["job_id"]
@@ -348,7 +387,14 @@ class JobStore:
             jobs.append(Job.from_hash(fields))
         if also is not None:
             also(pipe, jobs)
-        pipe.execute()
+        writes = [w for args, _ in pipe.command_stack for w in (len(args), *args)]
+        pipe.reset()
+        ids = [j.id for j in jobs]
+        slots = self.k("unfinished", specs[0].get("principal", "")) if cap > 0 else ""
+        ok, count = self._commit(keys=[slots], args=[self.k("job", ""), int(cap), repr(now), RESERVATION_TTL_S,
+                                                     len(ids), *ids, *writes])
+        if not ok:
+            raise CapReached(int(count))
         return jobs
 
     # --- outbox: record written, message maybe not sent --------------------------------------------
@@ -498,7 +544,8 @@ class JobStore:
         """Take one slot of ``principal``'s cap for each of ``job_ids`` (a batch takes all or none), in one
         Lua script: the check and the reservation cannot be split by a concurrent submission. Returns
         (reserved, the unfinished count before them). The slots count from now on; a job that ends frees
-        its slot (dropped the next time the key looks full)."""
+        its slot (dropped the next time the key looks full). The same check as a submit's, which takes its
+        slots with its records (:meth:`create_many` with ``cap``)."""
         ok, count = self._reserve(keys=[self.k("unfinished", principal)],
                                   args=[self.k("job", ""), int(cap), repr(time.time() if now is None else now),
                                         RESERVATION_TTL_S, *job_ids])

@@ -1,5 +1,6 @@
 """API keys, per-key rate limiting and a limit on failed authentications per client address for /v1
-(a FastAPI dependency on the v1 routers)."""
+(a FastAPI dependency on the v1 routers). The dependency is async: the key check runs on the event loop,
+and only the counters (a Redis round trip) go to the threadpool, when there is a limit to count."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import time
 
 import redis
 from fastapi import Request
+from starlette.concurrency import run_in_threadpool
 
 from .errors import APIError
 
@@ -47,8 +49,6 @@ def _window_counts(state, incr: list[tuple[str, str]], get: list[tuple[str, str]
     window = str(int(time.time() // 60))
     keys_incr = [state.store.k(*name, window) for name in incr]
     keys_get = [state.store.k(*name, window) for name in get]
-    if not keys_incr and not keys_get:
-        return []
     try:
         pipe = state.redis.pipeline(transaction=False)
         for key in keys_incr:
@@ -62,7 +62,15 @@ def _window_counts(state, incr: list[tuple[str, str]], get: list[tuple[str, str]
     return [int(v) for v in out[:2 * len(keys_incr):2]] + [int(v or 0) for v in out[2 * len(keys_incr):]]
 
 
-def require_principal(request: Request) -> str:
+async def _counts(state, incr: list[tuple[str, str]], get: list[tuple[str, str]] = ()) -> list[int]:
+    """:func:`_window_counts` in the threadpool (a Redis round trip), or nothing at all when there is
+    nothing to count: a request with no limit to check never leaves the event loop here."""
+    if not incr and not get:
+        return []
+    return await run_in_threadpool(_window_counts, state, incr, get)
+
+
+async def require_principal(request: Request) -> str:
     """Authenticate (401) and rate limit (429) a /v1 request. Failed authentications are counted per client
     address: past ``auth_failures_per_minute`` every request from it is refused until the minute ends, a
     right key included (so keys cannot be guessed at speed)."""
@@ -74,11 +82,11 @@ def require_principal(request: Request) -> str:
     try:
         principal = principal_of(request)
     except APIError:
-        if fail_limit and _window_counts(state, [failures])[0] > fail_limit:
+        if fail_limit and (await _counts(state, [failures]))[0] > fail_limit:
             raise _too_many(blocked) from None
         raise
     limit = s.rate_limit_per_minute
-    counts = _window_counts(state, [("rl", principal)] if limit > 0 else [], [failures] if fail_limit else [])
+    counts = await _counts(state, [("rl", principal)] if limit > 0 else [], [failures] if fail_limit else [])
     if fail_limit and counts[-1] > fail_limit:
         raise _too_many(blocked)
     if limit > 0 and counts[0] > limit:

@@ -10,6 +10,7 @@ from jobstore import (CANCELED, KIND_CORRESPONDENCE, KIND_REGISTER, QUEUED, RUNN
                       TERMINAL, Job, new_id)
 from jobstore.callbacks import CallbackRefused, check_url, delivery
 from jobstore.queue import push_job, send_job
+from jobstore.records import CapReached
 
 from .errors import APIError, not_found
 from .schemas import BatchView, JobOptions, JobView
@@ -63,35 +64,18 @@ def check_device(settings, options: JobOptions) -> None:
                        "(NFICP_GPU_QUEUE is unset); use device 'auto' or 'cpu'")
 
 
-def reserve_quota(state: ServiceState, principal: str, job_ids: list[str]) -> None:
-    """Take a slot of ``principal``'s cap (``max_queued_per_key`` unfinished jobs) for each new job, or 429
-    ``too_many_queued``. Atomic in Redis (one script counts and reserves), so concurrent submissions, in
-    any number of API processes, never pass the cap together. Give the slots back with
-    :func:`release_quota` when the submission creates no job."""
-    cap = state.settings.max_queued_per_key
-    if cap <= 0:
-        return
-    ok, count = state.store.reserve_unfinished(principal, job_ids, cap)
-    if not ok:
-        raise APIError(429, "too_many_queued", f"this API key has {count} unfinished jobs; "
-                       f"the limit is {cap}: wait for some to finish", headers={"Retry-After": "30"})
-
-
-def release_quota(state: ServiceState, principal: str, job_ids: list[str]) -> None:
-    if state.settings.max_queued_per_key > 0:
-        try:
-            state.store.release_unfinished(principal, *job_ids)
-        except Exception:  # Redis away: the slot is dropped once stale (RESERVATION_TTL_S)
-            log.warning("could not give back the quota of a refused submission", exc_info=True)
-
-
 def _write_jobs(state: ServiceState, specs: list[dict], upload_bytes: int,
-                batch: tuple[str | None, list[str], str] = (None, [], "")) -> list[Job]:
-    """The records of new jobs, their batch, their messages and the upload counter in one Redis
-    transaction: a worker can only take a message once its record exists, and a record never waits for a
-    message an API process died before sending (so it needs no outbox entry). One round trip, no Celery
-    publish (``jobstore.queue.push_job`` writes the message ``send_task`` would)."""
-    batch_id, ids, principal = batch
+                batch: tuple[str | None, list[str]] = (None, [])) -> list[Job]:
+    """The records of new jobs, their slots of their key's cap (``max_queued_per_key`` unfinished jobs),
+    their batch, their messages and the upload counter in one atomic Redis step (one round trip): a
+    worker can only take a message once its record exists, a record never waits for a message an API
+    process died before sending (so it needs no outbox entry), and concurrent submissions, in any number
+    of API processes, never pass the cap together: 429 ``too_many_queued``, with nothing written, when the
+    jobs do not fit. No Celery publish (``jobstore.queue.push_job`` writes the message ``send_task``
+    would)."""
+    batch_id, ids = batch
+    principal = specs[0]["principal"]
+    cap = state.settings.max_queued_per_key
 
     def also(pipe, jobs):
         if batch_id:
@@ -101,7 +85,11 @@ def _write_jobs(state: ServiceState, specs: list[dict], upload_bytes: int,
         if upload_bytes:
             state.telemetry.add_upload_bytes(upload_bytes, pipe=pipe)
 
-    return state.store.create_many(specs, also=also)
+    try:
+        return state.store.create_many(specs, also=also, cap=cap)
+    except CapReached as e:
+        raise APIError(429, "too_many_queued", f"this API key has {e.count} unfinished jobs; "
+                       f"the limit is {cap}: wait for some to finish", headers={"Retry-After": "30"}) from None
 
 
 def _enqueue(state: ServiceState, jobs: list[Job]) -> None:
@@ -194,26 +182,20 @@ def checked_callback(settings, url: str | None) -> str | None:
 def accept_register_uploads(state: ServiceState, files: list[UploadedFile], options: JobOptions, principal: str,
                             batch_id: str | None = None, job_ids: list[str] | None = None,
                             callback_url: str | None = None) -> list[Job]:
-    """Check the caller's quota, the device and the callback URL, validate the uploaded scans, then store,
-    record and enqueue them: all the blocking work of a submit in one call, so a request leaves the event
-    loop once."""
+    """Check the device and the callback URL, validate the uploaded scans, then store, record and enqueue
+    them, taking their slots of the caller's cap (:func:`_write_jobs`): all the blocking work of a submit
+    in one call, so a request leaves the event loop once."""
     check_device(state.settings, options)
     callback_url = checked_callback(state.settings, callback_url)
-    job_ids = job_ids or [new_id() for _ in files]
-    reserve_quota(state, principal, job_ids)
-    try:
-        points = validate_files(state, files)
-        return create_register_jobs(state, files, points, options, principal, batch_id, job_ids, callback_url)
-    except BaseException:
-        release_quota(state, principal, job_ids)
-        raise
+    points = validate_files(state, files)
+    return create_register_jobs(state, files, points, options, principal, batch_id, job_ids, callback_url)
 
 
 def create_register_jobs(state: ServiceState, files: list[UploadedFile], points: list[int],
                          options: JobOptions, principal: str, batch_id: str | None = None,
                          job_ids: list[str] | None = None, callback_url: str | None = None) -> list[Job]:
-    """Move validated uploads into their job folders, then write the records, the batch and the messages
-    in one transaction (:func:`_write_jobs`)."""
+    """Move validated uploads into their job folders, then write the records, their slots of the cap, the
+    batch and the messages in one step (:func:`_write_jobs`)."""
     ids = job_ids or [new_id() for _ in files]
     try:
         specs = []
@@ -223,20 +205,22 @@ def create_register_jobs(state: ServiceState, files: list[UploadedFile], points:
                        "filename": f.filename}]
             specs.append(dict(job_id=job_id, kind=KIND_REGISTER, options=options.sent(),
                               inputs=inputs, batch_id=batch_id, principal=principal, callback_url=callback_url))
-        jobs = _write_jobs(state, specs, sum(f.size for f in files), batch=(batch_id, ids, principal))
-    except BaseException:
-        _undo(state, ids)
+        jobs = _write_jobs(state, specs, sum(f.size for f in files), batch=(batch_id, ids))
+    except BaseException as e:
+        _undo(state, ids, records=not isinstance(e, APIError))  # refused by the cap: no record was written
         raise
     for job in jobs:
         log.info("job queued", extra={"job_id": job.id, "batch_id": batch_id})
     return jobs
 
 
-def _undo(state: ServiceState, job_ids: list[str]) -> None:
+def _undo(state: ServiceState, job_ids: list[str], records: bool = True) -> None:
     """A submission that failed half-way (broker down) leaves no files and, where possible, no records.
     A message already sent for a removed record is dropped by the worker (no record: nothing to run)."""
     for job_id in job_ids:
         state.artifacts.delete(job_id)
+        if not records:
+            continue
         try:
             state.store.delete(job_id)
         except Exception:
@@ -256,13 +240,7 @@ def create_correspondence(state: ServiceState, sides: dict[str, UploadedFile | s
                           options: JobOptions, principal: str, job_id: str | None = None) -> Job:
     """``sides`` maps scan_a/scan_b to an upload or a finished registration job's id."""
     check_device(state.settings, options)
-    job_id = job_id or new_id()
-    reserve_quota(state, principal, [job_id])
-    try:
-        return _correspondence_job(state, sides, points, options, principal, job_id)
-    except BaseException:
-        release_quota(state, principal, [job_id])
-        raise
+    return _correspondence_job(state, sides, points, options, principal, job_id or new_id())
 
 
 def _correspondence_job(state: ServiceState, sides: dict[str, UploadedFile | str], points: dict[str, int],
@@ -296,8 +274,8 @@ def _correspondence_job(state: ServiceState, sides: dict[str, UploadedFile | str
         spec = dict(job_id=job_id, kind=KIND_CORRESPONDENCE, options=options.sent(), inputs=inputs,
                     principal=principal)
         job, = _write_jobs(state, [spec], sum(s.size for s in sides.values() if not isinstance(s, str)))
-    except BaseException:
-        _undo(state, [job_id])
+    except BaseException as e:
+        _undo(state, [job_id], records=not isinstance(e, APIError))  # refused by the cap: no record
         raise
     log.info("correspondence queued", extra={"job_id": job.id})
     return job

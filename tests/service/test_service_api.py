@@ -41,6 +41,34 @@ def test_submit_creates_a_queued_job_and_a_message(client, env):
     assert got["id"] == body["id"] and got["status"] == "queued"
 
 
+def test_a_submit_is_one_redis_round_trip(make_client, env, monkeypatch):
+    """A submit's record, its slot of the key's cap, its message and the upload counter reach Redis in
+    one round trip, and the rate limit's counters in one more: every command sent on any Redis connection
+    of this process is counted (kombu's too: no Celery publish), against the real Redis."""
+    import redis.connection
+
+    sent = []
+    real = redis.connection.AbstractConnection.send_packed_command
+
+    def counting(self, command, check_health=True):
+        sent.append(command)
+        return real(self, command, check_health)
+
+    monkeypatch.setattr(redis.connection.AbstractConnection, "send_packed_command", counting)
+    for limit, trips in ((0, 1), (1000, 2)):
+        client = make_client(rate_limit_per_minute=limit, max_queued_per_key=50)
+        assert submit(client).status_code == 202  # the first one loads the script (NOSCRIPT, SCRIPT LOAD)
+        sent.clear()
+        ids = [submit(client).json()["id"] for _ in range(3)]
+        assert len(sent) == 3 * trips, [bytes(c if isinstance(c, (bytes, bytearray)) else b"".join(c))[:80]
+                                        for c in sent]
+    assert queue_depth(env.redis(), env.settings()) == 8
+    store = JobStore(env.redis(), env.prefix)
+    assert all(store.get(j).status == "queued" for j in ids)
+    slots = env.redis().zrange(store.k("unfinished", store.get(ids[0]).principal), 0, -1)
+    assert set(ids) <= set(slots) and len(slots) == 8  # the cap counts every job written
+
+
 def test_unknown_and_malformed_ids_are_404_json(client):
     for path in ("/v1/jobs/" + "0" * 32, "/v1/jobs/../../etc/passwd", "/v1/jobs/abc/result",
                  "/v1/jobs/" + "f" * 32 + "/mesh", "/v1/batches/" + "1" * 32, "/v1/nothing"):
