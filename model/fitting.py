@@ -49,6 +49,7 @@ __all__ = [
     "initial_alignment",
     "fit_to_points",
     "refine_chamfer",
+    "refine_chamfer_batch",
     "refine_detail",
     "mesh_laplacian",
 ]
@@ -472,15 +473,35 @@ def _surface_indices(body_model: BodyModel) -> np.ndarray:
 
 def _chamfer_terms(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s2m: torch.Tensor | None,
                    nn_m2s: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean robust distances (scan->model, model->scan) for fixed nearest-neighbour indices; zeros if unused."""
-    zero = verts.new_zeros(())
+    """Mean robust distances (scan->model, model->scan) of one body, verts (K, 3), scan (N, 3), for fixed
+    nearest-neighbour indices nn_s2m (N,), nn_m2s (K,); zeros if unused. ``_chamfer_terms_batch`` of B = 1."""
+    s2m, m2s = _chamfer_terms_batch(verts[None], scan, direction, None if nn_s2m is None else nn_s2m[None],
+                                    None if nn_m2s is None else nn_m2s[None], sigma)
+    return s2m[0], m2s[0]
+
+
+def _chamfer_terms_batch(verts: torch.Tensor, scan: torch.Tensor, direction: str, nn_s2m: torch.Tensor | None,
+                         nn_m2s: torch.Tensor | None, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-body mean robust distances (scan->model (B,), model->scan (B,)) of verts (B, K, 3) against one scan
+    (N, 3), for fixed indices nn_s2m (B, N) and nn_m2s (B, K) (-1: a vertex without a match); zeros if unused."""
+    zero = verts.new_zeros(verts.shape[0])
     s2m = m2s = zero
     if direction in ("both", "scan_to_model"):
-        s2m = _geman_mcclure(((scan - verts[nn_s2m]) ** 2).sum(-1), sigma).mean()
+        rows = torch.arange(verts.shape[0], device=verts.device)[:, None]
+        s2m = _geman_mcclure(((scan[None] - verts[rows, nn_s2m]) ** 2).sum(-1), sigma).mean(-1)
     if direction in ("both", "model_to_scan"):
         rho = _geman_mcclure(((verts - scan[nn_m2s.clamp_min(0)]) ** 2).sum(-1), sigma)
-        m2s = torch.where(nn_m2s >= 0, rho, torch.zeros_like(rho)).mean()  # -1: vertex without a match
+        # an unmatched vertex adds 0 but still counts in the mean, so the term's scale does not depend on how
+        # many vertices found a part
+        m2s = torch.where(nn_m2s >= 0, rho, torch.zeros_like(rho)).mean(-1)
     return s2m, m2s
+
+
+def _subsample(n: int, max_points: int | None, seed: int) -> torch.Tensor | None:
+    """(max_points,) CPU indices of a random subset (``seed``) of n rows, or None when n <= max_points."""
+    if max_points is None or n <= max_points:
+        return None
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:max_points]
 
 
 def _working_scan(scan_points: torch.Tensor, max_points: int | None, seed: int,
@@ -488,9 +509,8 @@ def _working_scan(scan_points: torch.Tensor, max_points: int | None, seed: int,
     """The scan (N, 3) as detached float32, randomly subsampled (``seed``) to at most ``max_points``, and the
     matching rows of the per-point ``labels`` (N,) if given."""
     scan = scan_points.detach().to(torch.float32)
-    if max_points is not None and len(scan) > max_points:
-        g = torch.Generator().manual_seed(seed)
-        keep = torch.randperm(len(scan), generator=g)[:max_points]
+    keep = _subsample(len(scan), max_points, seed)
+    if keep is not None:
         scan = scan[keep.to(scan.device)]
         labels = None if labels is None else np.asarray(labels)[keep.numpy()]
     return scan, labels
@@ -573,51 +593,117 @@ def refine_chamfer(body_model: BodyModel, params: BodyParams, scan_points: torch
     With ``scan_labels`` (N,) (part of each scan point, -1 = unsure) and ``vertex_labels`` (V,) (part of each
     body-model vertex), nearest neighbours stay inside parts (``PartMatcher``), in both directions.
     ``vertex_stride`` > 1 uses every k-th surface vertex only (a coarse pass costs k times less).
+    ``refine_chamfer_batch`` of one start.
+    """
+    [(out, info)] = refine_chamfer_batch(body_model, [params], scan_points, direction, prior, iters, lr, sigma,
+                                         nn_every, weights, max_scan_points, seed, betas_lr_mult,
+                                         [(scan_labels, vertex_labels)], vertex_stride)
+    return out, info
+
+
+def _stack_params(starts: list[BodyParams], device) -> BodyParams:
+    """One BodyParams of batch B (each field (B, ...)) from B starts of batch 1, on ``device``."""
+    return BodyParams(**{f.name: torch.cat([getattr(p, f.name).detach().to(device) for p in starts])
+                         for f in fields(BodyParams)})
+
+
+def _part_matchers(labels: list[tuple[np.ndarray | None, np.ndarray | None]], keep: torch.Tensor | None,
+                   surface: np.ndarray, scan: torch.Tensor) -> list[PartMatcher | None]:
+    """Per start, a ``PartMatcher`` for its (scan_labels (N,), vertex_labels (V,)) on the working scan (rows
+    ``keep`` of the full scan, None: all) and the refined vertices ``surface``, or None (plain nearest
+    neighbours) unless both labels are given."""
+    pts = scan.cpu().numpy()
+    out = []
+    for scan_labels, vertex_labels in labels:
+        if scan_labels is None or vertex_labels is None:
+            out.append(None)
+            continue
+        rows = np.asarray(scan_labels) if keep is None else np.asarray(scan_labels)[keep.numpy()]
+        out.append(PartMatcher(np.asarray(vertex_labels)[surface], rows, pts))
+    return out
+
+
+def _batch_matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: cKDTree | None,
+                   parts: list[PartMatcher | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Nearest-neighbour indices of each body of verts (B, K, 3): (scan -> model (B, N), model -> scan (B, K))
+    for the terms ``direction`` uses, else None; within parts for a start with a ``PartMatcher``."""
+    per = [p.match(v) if p is not None else _matches(v, scan, direction, scan_tree) for p, v in zip(parts, verts)]
+    # a PartMatcher answers both directions, _matches only those used: keep what the direction uses
+    nn_s2m = torch.stack([m[0] for m in per]) if direction in ("both", "scan_to_model") else None
+    nn_m2s = torch.stack([m[1] for m in per]) if direction in ("both", "model_to_scan") else None
+    return nn_s2m, nn_m2s
+
+
+def _regulariser(free: _Free, kw: dict[str, torch.Tensor], prior: PosePrior | None,
+                 w: dict[str, float]) -> torch.Tensor:
+    """(B,) per-start w_betas |betas|^2 + w_scale log(scale)^2 (+ w_prior prior(body_pose))."""
+    reg = w["betas"] * (kw["betas"] ** 2).sum(-1) + w["scale"] * (free.log_scale ** 2).sum(-1)
+    return reg if prior is None else reg + w["prior"] * prior(kw["body_pose"])
+
+
+def refine_chamfer_batch(body_model: BodyModel, starts: list[BodyParams], scan_points: torch.Tensor,
+                         direction: Direction = "both", prior: PosePrior | None = None, iters: int = 150,
+                         lr: float = 0.01, sigma: tuple[float, float] = (0.05, 0.015), nn_every: int = 2,
+                         weights: dict[str, float] | None = None, max_scan_points: int | None = 20000,
+                         seed: int = 0, betas_lr_mult: float = 5.0,
+                         labels: list[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+                         vertex_stride: int = 1) -> list[tuple[BodyParams, dict]]:
+    """``refine_chamfer`` of B starts (each BodyParams of batch 1) against the same scan (N, 3), all at once.
+
+    One optimisation of batch B: the loss is the sum of the starts' own losses, so each start's gradient is
+    exactly its own, and Adam is elementwise, so this is B independent refinements (up to float32 summation
+    order) at about the per-step overhead (autograd, Adam, Python) of one. ``labels`` gives per start
+    (scan_labels (N,), vertex_labels (V,)) for part-constrained nearest neighbours, or (None, None) for plain
+    ones; None: all plain. The scan subsample (``seed``), the anneal and the lr schedule are shared. Returns per
+    start (params on the scan's device, info) as ``refine_chamfer``; "loss" is the start's own, "seconds" its
+    share (1/B) of the call's wall time, "batch_seconds" the whole call's and "batch_size" B.
     """
     if direction not in ("both", "scan_to_model", "model_to_scan"):
         raise ValueError(f"direction must be 'both', 'scan_to_model' or 'model_to_scan', got {direction!r}")
+    labels = [(None, None)] * len(starts) if labels is None else list(labels)
+    if not starts or len(labels) != len(starts):
+        raise ValueError(f"need at least one start and one labels pair per start, got {len(starts)} starts "
+                         f"and {len(labels)} labels")
     t0 = time.perf_counter()
     w = {**CHAMFER_WEIGHTS, **(weights or {})}
     device = scan_points.device
-    scan, scan_labels = _working_scan(scan_points, max_scan_points, seed, scan_labels)
+    keep = _subsample(len(scan_points), max_scan_points, seed)
+    scan, _ = _working_scan(scan_points, max_scan_points, seed)
     surface = _surface_indices(body_model)[::max(1, int(vertex_stride))]
     skin = Skinner(body_model, surface, device=device)
     scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
-    parts = None
-    if scan_labels is not None and vertex_labels is not None:
-        parts = PartMatcher(np.asarray(vertex_labels)[surface], scan_labels, scan.cpu().numpy())
+    parts = _part_matchers(labels, keep, surface, scan)
     prior = _on(prior, device) if prior is not None else None
-    free = _Free(params.to(device))
+    free = _Free(_stack_params(starts, device))
     opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
 
     with torch.no_grad():
-        before = _mean_distances(skin(**free.kwargs())[0][0], scan, scan_tree)
+        verts0 = skin(**free.kwargs())[0]
+        before = [_mean_distances(v, scan, scan_tree) for v in verts0]
     nn_s2m = nn_m2s = None
-    loss = torch.zeros(())
+    losses = torch.zeros(len(starts))
     for step in range(iters):
         frac = step / max(iters - 1, 1)
         sig = sigma[0] * (sigma[1] / sigma[0]) ** min(1.0, 2 * frac)  # geometric anneal over the first half
         _set_lr(opt, _lr_at(step, iters, lr))
         kw = free.kwargs()
-        verts = skin(**kw)[0][0]
+        verts = skin(**kw)[0]  # (B, K, 3)
         if step % nn_every == 0:
-            if parts is not None:
-                nn_s2m, nn_m2s = parts.match(verts)
-            else:
-                nn_s2m, nn_m2s = _matches(verts, scan, direction, scan_tree)
-        s2m, m2s = _chamfer_terms(verts, scan, direction, nn_s2m, nn_m2s, sig)
-        loss = s2m + m2s + w["betas"] * (kw["betas"] ** 2).sum() + w["scale"] * (free.log_scale ** 2).sum()
-        if prior is not None:
-            loss = loss + w["prior"] * prior(kw["body_pose"])[0]
+            nn_s2m, nn_m2s = _batch_matches(verts, scan, direction, scan_tree, parts)
+        s2m, m2s = _chamfer_terms_batch(verts, scan, direction, nn_s2m, nn_m2s, sig)
+        losses = s2m + m2s + _regulariser(free, kw, prior, w)  # (B,)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        losses.sum().backward()  # no term couples two starts: each start's gradient is its own loss's
         opt.step()
-    out = free.params()
     with torch.no_grad():
-        after = _mean_distances(skin(**out.as_kwargs())[0][0], scan, scan_tree)
-    info = {"loss": float(loss.detach()), "before": before, "after": after, "seconds": time.perf_counter() - t0,
-            "num_scan_points": int(len(scan)), "num_model_vertices": skin.num_vertices}
-    return out, info
+        verts1 = skin(**free.kwargs())[0]
+        after = [_mean_distances(v, scan, scan_tree) for v in verts1]
+    seconds = time.perf_counter() - t0
+    return [(free.params(i), {"loss": float(losses[i].detach()), "before": before[i], "after": after[i],
+                              "seconds": seconds / len(starts), "batch_seconds": seconds,
+                              "batch_size": len(starts), "num_scan_points": int(len(scan)),
+                              "num_model_vertices": skin.num_vertices})
+            for i in range(len(starts))]
 
 
 # --------------------------------------------------------------------------------------------------------------

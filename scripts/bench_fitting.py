@@ -2,11 +2,17 @@
 
     .venv/bin/python scripts/bench_fitting.py                # main table, 10 bodies
     .venv/bin/python scripts/bench_fitting.py --n 20 --compare   # plus optimiser / prior / NN / LBS comparisons
+    .venv/bin/python scripts/bench_fitting.py --n 3 --coarse     # only: coarse passes one by one vs batched
 
 Bodies: ``make_bodies(split="test")`` (held-out shapes, ``sample_poses`` poses, random yaw, scale 1). Errors are
 mean Euclidean distances over all 13,718 vertices against the true mesh; orientation error is the geodesic
 angle between the fitted and true global_orient. Chamfer starts: the fit to exact points plus N(0, 0.05 rad) on
 every pose value and a 4 cm translation error. Runs on CPU with ``--threads`` torch threads (default 1).
+
+``--coarse``: the pipeline's coarse passes (``stage_part_refine``: 100 steps, sigma 0.1 -> 0.03 m, every 3rd
+surface vertex, 3,000 scan points) from 7 starts per body (the truth plus N(0, 0.1 rad) pose and 3 cm
+translation errors; 4 part-constrained, 3 label-free, as the fit and 3 arm restarts give), each by its own
+``refine_chamfer`` call and all in one ``refine_chamfer_batch`` call; parts are the template's 16 segments.
 """
 
 from __future__ import annotations
@@ -27,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.body_model import load_body_model  # noqa: E402
 from model.fitting import (  # noqa: E402
     BodyParams, Skinner, _nearest, _nearest_cdist, fit_to_points, mesh_laplacian, posed_vertices, refine_chamfer,
-    refine_detail)
+    refine_chamfer_batch, refine_detail)
 from model.pose_prior import build_pose_prior, load_pose_prior  # noqa: E402
 from model.synthetic import ScanOptions, make_bodies, make_scan, sample_poses  # noqa: E402
-from model.template import build_template  # noqa: E402
+from model.template import build_template, vertex_segments  # noqa: E402
 
 
 def vertex_error(bm, params, body) -> float:
@@ -103,6 +109,39 @@ def chamfer_rows(bm, prior, bodies, fits, rng, iters=150):
     return rows
 
 
+COARSE = {"iters": 100, "sigma": (0.1, 0.03), "vertex_stride": 3, "max_scan_points": 3000}
+
+
+def coarse_rows(bm, tp, prior, bodies, rng, num_starts=7):
+    """Seconds per body for ``num_starts`` coarse passes one by one and batched, and how far apart they end."""
+    vertex_labels = vertex_segments(tp, bm.v_template.numpy())  # the network's 16 parts, as the pipeline's
+    seq, bat, diff = [], [], []
+    for b in bodies:
+        scan = make_scan(b, ScanOptions(num_points=10000), rng)
+        points = torch.as_tensor(scan.points, dtype=torch.float32)
+        labelled = (vertex_labels[scan.vertex_of_point], vertex_labels)
+        # as the pipeline: the fit part-constrained, then each restart part-constrained and label-free
+        labels = [labelled if k == 0 or k % 2 else (None, None) for k in range(num_starts)]
+        starts = []
+        for _ in range(num_starts):
+            start = truth(b)
+            start.body_pose += torch.as_tensor(rng.normal(0.0, 0.1, (1, 69)), dtype=torch.float32)
+            start.transl += torch.as_tensor(rng.normal(0.0, 0.03, (1, 3)), dtype=torch.float32)
+            starts.append(start)
+        t = time.perf_counter()
+        alone = [refine_chamfer(bm, s, points, "both", prior, scan_labels=sl, vertex_labels=vl, **COARSE)[0]
+                 for s, (sl, vl) in zip(starts, labels)]
+        seq.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        together = refine_chamfer_batch(bm, starts, points, "both", prior, labels=labels, **COARSE)
+        bat.append(time.perf_counter() - t)
+        diff.append(max(float(np.linalg.norm(posed_vertices(bm, a).numpy() - posed_vertices(bm, p).numpy(),
+                                             axis=1).max()) for a, (p, _) in zip(alone, together)))
+    return [f"| {num_starts} coarse passes, one by one | {np.mean(seq):.2f} | {np.max(seq):.2f} | |",
+            f"| {num_starts} coarse passes, batched | {np.mean(bat):.2f} | {np.max(bat):.2f} | "
+            f"{np.mean(seq) / np.mean(bat):.2f}x faster; results apart by {max(diff) * 1000:.3f} mm at most |"]
+
+
 def detail_rows(bm, bodies, rng, weights=(10.0, 0.0)):
     rows = []
     lap = mesh_laplacian(bm.faces, bm.num_vertices)
@@ -154,6 +193,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compare", action="store_true", help="also optimiser, prior, NN and LBS comparisons")
+    ap.add_argument("--coarse", action="store_true", help="only the coarse passes, one by one vs batched")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     bm = load_body_model()
@@ -162,6 +202,11 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     bodies = make_bodies(bm, args.n, rng, split="test")
     print(f"{args.n} held-out bodies, torch threads {args.threads}\n")
+    if args.coarse:
+        print("| coarse passes per body | mean s | max s | notes |")
+        print("|---|---|---|---|")
+        print("\n".join(coarse_rows(bm, tp, prior, bodies, rng)), flush=True)
+        return
     print("| stage | mean err cm | p90 | max | notes | mean s | max s |")
     print("|---|---|---|---|---|---|---|")
     rows, fits = fit_rows(bm, tp, prior, bodies, rng)
