@@ -176,6 +176,24 @@ def limb_score(limb_verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree,
     return out
 
 
+def most_gain(scan: np.ndarray, rest_distance: np.ndarray, limb: np.ndarray, root: np.ndarray,
+              middle: np.ndarray, cap: float, settled: float = 0.03, margin: float = 0.02) -> float:
+    """An upper bound (metres) on how much any placement of one limb can lower the mean truncated scan ->
+    body distance (``rest_distance`` (N,) to the rest of the body, ``limb`` (K, 3) the limb's vertices as
+    posed now) below ``settled``: the search is for limbs the scan has somewhere else, and distances under a
+    few centimetres are the Chamfer refinement's to lower. Every vertex of the limb stays within ``extent`` =
+    |middle - root| + |vertex - middle| of the root joint however the root and middle joints turn
+    (``margin`` for the blend of the skinning weights), so a scan point (N, 3) at distance r from the root
+    can come no nearer to it than r - extent.
+
+    On a scan the body already lies on (most scans, once the arms are restarted) no limb can gain, and its
+    search (a third of the refinement stage's time, realval profile) is skipped."""
+    extent = np.linalg.norm(middle - root) + np.linalg.norm(limb - middle, axis=1).max() + margin
+    now = np.minimum(np.minimum(rest_distance, cKDTree(limb).query(scan)[0]), cap)
+    floor = np.maximum(np.linalg.norm(scan - root, axis=1) - extent, settled)
+    return float(np.maximum(now - floor, 0.0).sum() / len(scan))
+
+
 def limb_vertices(body_model: BodyModel, root: int, vertices: np.ndarray) -> np.ndarray:
     """Positions (into ``vertices``, a vertex subset) of the vertices mostly skinned to joint ``root`` and
     the joints below it."""
@@ -206,8 +224,9 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
     (``directions_to_unexplained``, ``aimed_candidates``). The ``polish`` best whose root rotations are at
     least ``min_separation`` radians apart (``distinct_best``) and the best of each aimed direction are
     polished by a pattern search; the best of those that lower the mean scan -> body distance by
-    ``min_gain`` metres or more (where the direction uses it) is kept. Returns (params, info) with the score
-    before and after and the limbs that moved. Global orientation, shape and the other joints stay."""
+    ``min_gain`` metres or more (where the direction uses it) is kept; a limb that cannot gain that much
+    (``most_gain``) is not searched. Returns (params, info) with the score before and after, the limbs
+    searched and the limbs that moved. Global orientation, shape and the other joints stay."""
     dev = params.device
     rng = np.random.default_rng(seed)
     scan = scan_points.detach().to(dev)
@@ -236,7 +255,7 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
 
     before = whole(posed(best.body_pose))
     parents = body_model.smpl.parents.detach().cpu().numpy()
-    moved = []
+    moved, searched = [], []
     for limb in limbs:
         members = limb_vertices(body_model, limb.root, surface)
         rest = np.setdiff1d(np.arange(len(surface)), members)
@@ -277,6 +296,11 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         end = int(np.flatnonzero(parents == limb.middle)[0])  # the wrist or the ankle
         reach = 1.15 * (np.linalg.norm(joints[limb.middle] - joints[limb.root])
                         + np.linalg.norm(joints[end] - joints[limb.middle]))
+        if direction in ("both", "scan_to_model") and most_gain(
+                scan.cpu().numpy(), rest_distance, current[idx].cpu().numpy(), joints[limb.root],
+                joints[limb.middle], cap) < min_gain:
+            continue  # no placement of this limb can explain min_gain more of the scan: skip its search
+        searched.append(limb.name)
         seen = directions_to_unexplained(joints[limb.root], reach, scan.cpu().numpy(), rest_distance)
         to_parent = parent_rotation(parents, best.global_orient[0].cpu().numpy(), best.body_pose[0].cpu().numpy(),
                                     limb.root).inv()
@@ -310,4 +334,4 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
             best.body_pose = min(found, key=lambda t: t[0])[1]
             moved.append(limb.name)
     after = whole(posed(best.body_pose))
-    return best, {"before": before, "after": after, "moved": moved}
+    return best, {"before": before, "after": after, "moved": moved, "searched": searched}

@@ -26,7 +26,7 @@ from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from model.clutter import clutter_mask
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
-from model.fitting import BodyParams, fit_to_points, refine_chamfer, refine_detail
+from model.fitting import BodyParams, fit_to_points, refine_chamfer_batch, refine_detail
 from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, start_points, vertex_descent,
                          vote_template_points)
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
@@ -336,42 +336,44 @@ def refinement_points(work_metric: np.ndarray, labels: np.ndarray | None, opts: 
     return torch.as_tensor(pts, dtype=torch.float32), labels
 
 
-def stage_part_refine(engine: Engine, params: BodyParams, target: torch.Tensor, labels: np.ndarray | None,
-                      opts: RegistrationOptions, use_labels: bool = True) -> tuple[BodyParams, dict]:
-    """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``):
-    it moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
-    (``PartMatcher``). A no-op without labels or with refinement ``none``. ``use_labels=False`` runs the same
-    coarse pass with nearest neighbours anywhere (the label-free restarts of ``stage_fit_and_refine``).
+def stage_part_refine(engine: Engine, starts: list[tuple[BodyParams, bool]], target: torch.Tensor,
+                      labels: np.ndarray | None, opts: RegistrationOptions) -> list[tuple[BodyParams, dict]]:
+    """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``)
+    from each of ``starts`` ``(params, use_labels)``, all in one batch (``refine_chamfer_batch``): it moves
+    limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
+    (``PartMatcher``). ``use_labels=False`` runs the same coarse pass with nearest neighbours anywhere (the
+    label-free restarts of ``stage_fit_and_refine``). A no-op (each start returned as it is, info ``{}``)
+    without labels or with refinement ``none``.
 
     The hands' labels are not used here (``engine.trusted_segments``): a hand is smaller than two voxels of
     the network's grid, and on real people the field confidently labels chest points as hands (realval); the
     forearms place the arm and the hands follow it, then the plain Chamfer settles them."""
-    if labels is None or opts.part_refine_iters <= 0 or opts.refinement == "none":
-        return params, {}
-    scan_labels = vertex_labels = None  # use_labels False: the same coarse pass, nearest neighbours anywhere
-    if use_labels:
-        trusted = engine.trusted_segments
-        scan_labels = np.where(np.isin(labels, trusted), labels, -1)
-        vertex_labels = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
-    return refine_chamfer(engine.body_model, params, target.to(engine.device), KINDS[opts.kind], engine.prior,
-                          iters=opts.part_refine_iters, sigma=tuple(opts.part_sigma), scan_labels=scan_labels,
-                          vertex_labels=vertex_labels, vertex_stride=3, max_scan_points=3000)
+    if labels is None or opts.part_refine_iters <= 0 or opts.refinement == "none" or not starts:
+        return [(params, {}) for params, _ in starts]
+    trusted = engine.trusted_segments
+    part_labels = (np.where(np.isin(labels, trusted), labels, -1),
+                   np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1))
+    return refine_chamfer_batch(engine.body_model, [params for params, _ in starts], target.to(engine.device),
+                                KINDS[opts.kind], engine.prior, iters=opts.part_refine_iters,
+                                sigma=tuple(opts.part_sigma), vertex_stride=3, max_scan_points=3000,
+                                labels=[part_labels if use else (None, None) for _, use in starts])
 
 
-def stage_refine(engine: Engine, params: BodyParams, target: torch.Tensor,
-                 opts: RegistrationOptions) -> tuple[BodyParams, np.ndarray | None, dict]:
-    """Chamfer refinement against the (M, 3) metric ``target`` points (direction by scan kind) and, for
-    ``detail``, per-vertex displacements."""
+def stage_refine(engine: Engine, starts: list[BodyParams], target: torch.Tensor,
+                 opts: RegistrationOptions) -> list[tuple[BodyParams, np.ndarray | None, dict]]:
+    """Chamfer refinement of each of ``starts`` against the (M, 3) metric ``target`` points (direction by scan
+    kind), all in one batch, and, for ``detail``, per-vertex displacements of each."""
     if opts.refinement == "none":
-        return params, None, {}
+        return [(params, None, {}) for params in starts]
     target = target.to(engine.device)
-    params, info = refine_chamfer(engine.body_model, params, target, KINDS[opts.kind], engine.prior,
-                                  iters=opts.chamfer_iters, sigma=tuple(opts.chamfer_sigma))
-    displacements = None
-    if opts.refinement == "detail":
-        displacements = refine_detail(engine.body_model, params, target)
-        displacements = displacements.detach().cpu().numpy()
-    return params, displacements, info
+    out = []
+    for params, info in refine_chamfer_batch(engine.body_model, starts, target, KINDS[opts.kind], engine.prior,
+                                             iters=opts.chamfer_iters, sigma=tuple(opts.chamfer_sigma)):
+        displacements = None
+        if opts.refinement == "detail":
+            displacements = refine_detail(engine.body_model, params, target).detach().cpu().numpy()
+        out.append((params, displacements, info))
+    return out
 
 
 def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float = 0.02) -> tuple[float, float]:
@@ -399,6 +401,11 @@ class FitOutcome:
 ARM_JOINTS = (13, 14, 16, 17, 18, 19, 20, 21, 22, 23)
 
 
+# A limb-search start whose coarse pass lies this much (m) worse on the scan than the best other start is not
+# refined (``stage_fit_and_refine``).
+LIMB_MARGIN = 0.002
+
+
 # Shoulder abduction (rotation about the body's z axis, radians) of each arm restart, from the rest A pose:
 # the rest pose itself, arms along the body, arms horizontal (T pose). Left shoulder is joint 16, right 17.
 ARM_STARTS = {"arms_at_rest": 0.0, "arms_down": -0.7, "arms_out": 0.8}
@@ -412,6 +419,25 @@ def arms_restarted(params: BodyParams, abduction: float) -> BodyParams:
     out.body_pose[:, 15 * 3 + 2] = abduction  # joint 16, z
     out.body_pose[:, 16 * 3 + 2] = -abduction  # joint 17, z (mirrored)
     return out
+
+
+def starts_to_refine(tried: list[tuple], limb_margin: float = LIMB_MARGIN) -> list[tuple]:
+    """Which coarse passes get the full refinement: ``tried`` holds ``(surface distance, start name, ...)``
+    per coarse pass; returns the best of each family, part-constrained, label-free (``*_free``) and limb search
+    (``limb_search*``), in that order.
+
+    The label-free passes minimise the very distance that ranks them, so they would always outrank the
+    part-constrained ones: the best of each family gets the full refinement and the final body decides. The
+    limb search's starts are a family of their own: a coarse pass from a searched limb can look better than it
+    refines (realval), so they never displace the other families' best; and one that lies more than
+    ``limb_margin`` (m) worse than the best other start never refined best on the realval clean scans (5 of
+    22, session 15), so it is not refined at all."""
+    limb = [t for t in tried if t[1].startswith("limb_search")]
+    others = [t for t in tried if not t[1].startswith("limb_search")]
+    families = [[t for t in others if t[1].endswith("_free") == free] for free in (False, True)]
+    if limb and (not others or min(t[0] for t in limb) <= min(t[0] for t in others) + limb_margin):
+        families.append(limb)
+    return [min(f, key=lambda t: t[0]) for f in families if f]
 
 
 def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
@@ -438,14 +464,15 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                                       if opts.arm_restarts else [])
         tried = []
 
-        def coarse(start_name: str, start: BodyParams, free: bool) -> None:
-            params, info = stage_part_refine(engine, start, target, labels, opts, use_labels=not free)
-            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
-            tried.append((score, start_name + ("_free" if free else ""), params, info))
+        def coarse(named: list[tuple[str, BodyParams, bool]]) -> None:
+            """The coarse pass from each (name, start, label-free) at once; each scored on the scan."""
+            done = stage_part_refine(engine, [(start, not free) for _, start, free in named], target, labels, opts)
+            for (start_name, _, free), (params, info) in zip(named, done):
+                score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
+                tried.append((score, start_name + ("_free" if free else ""), params, info))
 
-        for start_name, start in starts:
-            for free in (False, True) if opts.free_restarts and start_name != "fit" else (False,):
-                coarse(start_name, start, free)
+        coarse([(start_name, start, free) for start_name, start in starts
+                for free in ((False, True) if opts.free_restarts and start_name != "fit" else (False,))])
         search_record = {}
         if opts.limb_search:
             # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
@@ -455,25 +482,22 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
             bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
             if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
                 bases.pop("coarse")
+            moved = []
             for base_name in (b for b in opts.limb_search_from if b in bases):
                 searched, search_info = search_limbs(engine.body_model, bases[base_name],
                                                      target.to(engine.device), KINDS[opts.kind])
                 if search_info["moved"]:
                     # placed by distances alone, so only the label-free pass (its part-constrained pass won that
                     # family on 1 realval shape of 22)
-                    coarse(f"limb_search_{base_name}", searched, True)
-                search_record[base_name] = {"moved": search_info["moved"],
+                    moved.append((f"limb_search_{base_name}", searched, True))
+                search_record[base_name] = {"moved": search_info["moved"], "searched": search_info["searched"],
                                             "before_m": round(search_info["before"], 5),
                                             "after_m": round(search_info["after"], 5)}
+            coarse(moved)
         by_start = {t[1]: round(t[0], 5) for t in tried}
-        # The label-free passes minimise the very distance that ranks them, so they would always outrank the
-        # part-constrained ones: the best of each family gets the full refinement and the final body decides.
-        # The limb search's starts are a family of their own: a coarse pass from a searched limb can look
-        # better than it refines (realval), so they never displace the other families' best.
-        families = [[t for t in tried if t[1].endswith("_free") == free and not t[1].startswith("limb_search")]
-                    for free in (False, True)] + [[t for t in tried if t[1].startswith("limb_search")]]
-        for _, start_name, params, part_info in [min(f, key=lambda t: t[0]) for f in families if f]:
-            params, displacements, ref_info = stage_refine(engine, params, target, opts)
+        chosen = starts_to_refine(tried)
+        refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
+        for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
             score, coverage = surface_fit(verts, work_metric, opts.kind)

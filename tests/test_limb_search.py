@@ -113,3 +113,48 @@ def test_parent_rotation_turns_a_rest_bone_as_the_posed_skeleton_does(body_model
         own = Rotation.from_rotvec(pose[0, (root - 1) * 3:root * 3].numpy())
         bone = (world * own).apply((rest[middle] - rest[root]).numpy())
         np.testing.assert_allclose(bone, (posed[middle] - posed[root]).numpy(), atol=1e-4)
+
+
+def test_most_gain_bounds_what_any_placement_of_the_limb_explains(body_model):
+    # the bound lets search_limbs skip a limb that cannot gain: no placement may beat it (with settled=0, the
+    # exact bound; by default distances under 3 cm are left to the refinement)
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from model.fitting import Skinner, _surface_indices
+    from model.limb_search import limb_vertices, most_gain
+
+    truth = torch.zeros(1, 69)
+    truth[0, 16 * 3:16 * 3 + 3] = torch.tensor([0.0, 0.0, -1.8])  # right arm raised
+    scan = posed_vertices(body_model, _params(truth))[::3].numpy()
+    start = _params(torch.zeros(1, 69))
+    surface = _surface_indices(body_model)[::4]
+    skin = Skinner(body_model, surface)
+    limb = LIMBS[3]  # right arm: root 17, middle 19
+    members = limb_vertices(body_model, limb.root, surface)
+    rest = np.setdiff1d(np.arange(len(surface)), members)
+    rng = np.random.default_rng(0)
+    n = 300
+    pose = start.body_pose.repeat(n + 1, 1)
+    pose[1:, (limb.root - 1) * 3:limb.root * 3] = torch.as_tensor(Rotation.random(n, random_state=1).as_rotvec(),
+                                                                  dtype=torch.float32)
+    pose[1:, (limb.middle - 1) * 3:limb.middle * 3] = torch.as_tensor(rng.uniform(-2.5, 2.5, (n, 3)),
+                                                                      dtype=torch.float32)
+    rep = lambda t: t.expand(n + 1, -1)
+    with torch.no_grad():
+        verts, joints = skin(rep(start.betas), pose, rep(start.global_orient), rep(start.transl), rep(start.scale))
+    verts, joints = verts.numpy(), joints[0].numpy()
+    rest_distance = cKDTree(verts[0][rest]).query(scan)[0]
+    cap = 0.3
+    explained = [np.minimum(np.minimum(rest_distance, cKDTree(v[members]).query(scan)[0]), cap).mean() for v in verts]
+    bound = most_gain(scan, rest_distance, verts[0][members], joints[limb.root], joints[limb.middle], cap,
+                      settled=0.0)
+    gains = explained[0] - np.array(explained[1:])
+    assert gains.max() > 0.01  # some placements do explain the raised arm
+    assert gains.max() <= bound + 1e-9
+    # a body already on the scan (within 3 cm everywhere): no limb is searched, nothing moves
+    on_scan = posed_vertices(body_model, _params(truth))[::3]
+    _, info = search_limbs(body_model, _params(truth), on_scan, "both")
+    assert info["searched"] == [] and info["moved"] == []
+    _, info = search_limbs(body_model, start, on_scan, "both")
+    assert "right_arm" in info["searched"] and "right_arm" in info["moved"]

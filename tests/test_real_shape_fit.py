@@ -185,3 +185,15 @@ def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
     error = np.linalg.norm(reg.vertices - verts, axis=1).mean()
     assert reg.metrics["tilt"] == "minus_z_up", reg.metrics.get("retries")
     assert error < 0.03, (error, reg.metrics.get("retries"))  # upright only (tilt_retry=False): 0.77 m
+
+
+def test_the_best_start_of_each_family_is_refined_and_a_limb_search_start_only_when_it_lies_near_the_best():
+    from model.pipeline import LIMB_MARGIN, starts_to_refine
+
+    tried = [(0.030, "fit"), (0.025, "arms_at_rest"), (0.021, "arms_at_rest_free"), (0.024, "arms_out_free"),
+             (0.022, "limb_search_fit_free")]
+    assert [t[1] for t in starts_to_refine(tried)] == ["arms_at_rest", "arms_at_rest_free", "limb_search_fit_free"]
+    worse = tried[:-1] + [(0.021 + LIMB_MARGIN + 0.001, "limb_search_fit_free"), (0.05, "limb_search_coarse_free")]
+    assert [t[1] for t in starts_to_refine(worse)] == ["arms_at_rest", "arms_at_rest_free"]
+    best = tried[:-1] + [(0.05, "limb_search_fit_free"), (0.015, "limb_search_coarse_free")]
+    assert [t[1] for t in starts_to_refine(best)][-1] == "limb_search_coarse_free"
