@@ -482,18 +482,18 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
             bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
             if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
                 bases.pop("coarse")
-            moved = []
+            limb_starts = []
             for base_name in (b for b in opts.limb_search_from if b in bases):
                 searched, search_info = search_limbs(engine.body_model, bases[base_name],
                                                      target.to(engine.device), KINDS[opts.kind])
                 if search_info["moved"]:
                     # placed by distances alone, so only the label-free pass (its part-constrained pass won that
                     # family on 1 realval shape of 22)
-                    moved.append((f"limb_search_{base_name}", searched, True))
+                    limb_starts.append((f"limb_search_{base_name}", searched, True))
                 search_record[base_name] = {"moved": search_info["moved"], "searched": search_info["searched"],
                                             "before_m": round(search_info["before"], 5),
                                             "after_m": round(search_info["after"], 5)}
-            coarse(moved)
+            coarse(limb_starts)
         by_start = {t[1]: round(t[0], 5) for t in tried}
         chosen = starts_to_refine(tried)
         refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
