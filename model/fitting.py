@@ -9,6 +9,8 @@ inputs (CPU or CUDA); the body model's arrays are copied there as needed. Stages
 ``fit_to_points``      L1 (per-point Euclidean) between the model's template vertices and the 690 points
                        + pose prior + |betas|^2; global parameters first, then all of them (Adam). Only the 690
                        template vertices are skinned (``Skinner`` on a vertex subset), so it is fast on a CPU.
+``fit_to_points_batch`` the same for B targets in one optimisation of batch B (the orientation screening's
+                       8 yaws); ``fit_to_points`` is its B = 1 case.
 ``refine_chamfer``     robust (Geman-McClure) Chamfer between the model's surface vertices and the scan, in both
                        directions, scan-to-model only (partial scans) or model-to-scan only (clutter), with the
                        same prior and shape regulariser; nearest neighbours by cKDTree on detached points (or
@@ -47,7 +49,9 @@ __all__ = [
     "posed_vertices",
     "umeyama",
     "initial_alignment",
+    "initial_alignment_batch",
     "fit_to_points",
+    "fit_to_points_batch",
     "refine_chamfer",
     "refine_chamfer_batch",
     "refine_detail",
@@ -241,6 +245,19 @@ class _Free(torch.nn.Module):
         kw = self.kwargs()
         return BodyParams(**{k: v[i:i + 1].detach().clone() for k, v in kw.items()})
 
+    def row(self, i: int) -> "_Free":
+        """A new one-body ``_Free`` holding a copy of body i's raw parameters (log-scale as is: no exp/log
+        round trip)."""
+        one = _Free(self.params(i))
+        one.load_state_dict({name: p.detach()[i:i + 1] for name, p in self.named_parameters()})
+        return one
+
+    def set_row(self, i: int, one: "_Free") -> None:
+        """Body i's parameters := those of the one-body ``one``, in place."""
+        with torch.no_grad():
+            for name, p in one.named_parameters():
+                getattr(self, name)[i:i + 1] = p
+
     def global_params(self) -> list[torch.nn.Parameter]:
         return [self.global_orient, self.transl, self.log_scale]
 
@@ -277,6 +294,67 @@ def _batch_params(betas, pose, orient, transl, scale) -> BodyParams:
     return BodyParams(betas=betas, body_pose=pose, global_orient=orient, transl=transl, scale=scale)
 
 
+def _yaw_hypotheses(rest: np.ndarray, root: np.ndarray, dst: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The 8 starting similarities of ``initial_alignment`` for one target: (orient (8, 3) axis-angle,
+    transl (8, 3), scale) placing the rest-pose template points ``rest`` (K, 3), root joint ``root`` (3,), onto
+    ``dst`` (K, 3). Float64 numpy."""
+    s, rot, _ = umeyama(rest, dst)
+    hyps = [rot @ _rot_y(k * math.pi / 2) for k in range(4)] + [_rot_y(k * math.pi / 2) for k in range(4)]
+    orient, transl = [], []
+    for r in hyps:
+        t = dst.mean(0) - s * r @ rest.mean(0)
+        # BodyModel rotates about the root joint J0, then scales about the origin, then translates.
+        transl.append(t + s * (r @ root - root))
+        orient.append(Rotation.from_matrix(r).as_rotvec())
+    return np.array(orient), np.array(transl), s
+
+
+def initial_alignment_batch(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
+                            iters: int = 40, lr: float = 0.03, point_weights: torch.Tensor | None = None
+                            ) -> tuple[BodyParams, np.ndarray]:
+    """``initial_alignment`` of B targets at once: points (B, K, 3), point_weights (B, K) or None.
+
+    The B x 8 hypotheses are polished in one Adam run of batch 8B; the loss is the sum of their own losses
+    and Adam is elementwise, so each is polished as on its own. Returns (the best hypothesis of each target as
+    one ``BodyParams`` of batch B, the (B, 8) final hypothesis losses).
+    """
+    device = points.device
+    pts = points.detach().to(torch.float32)
+    b, k = pts.shape[:2]
+    wts = _normalised_weights_batch(point_weights, b, k, device)
+    skin = Skinner(body_model, template_indices, device=device)
+    rest = skin.v_template.cpu().numpy().astype(np.float64)  # rest pose, mean shape: LBS is the identity
+    root = skin.j_template[0].cpu().numpy().astype(np.float64)
+    per_target = [_yaw_hypotheses(rest, root, dst) for dst in pts.cpu().numpy().astype(np.float64)]
+    nh = len(per_target[0][0])
+    h = b * nh  # rows target-major: target i's hypotheses are rows i*nh .. i*nh + nh - 1
+    f32 = {"dtype": torch.float32, "device": device}
+    start = _batch_params(torch.zeros(h, skin.num_betas, device=device), torch.zeros(h, NUM_BODY_POSE, device=device),
+                          torch.as_tensor(np.concatenate([o for o, _, _ in per_target]), **f32),
+                          torch.as_tensor(np.concatenate([t for _, t, _ in per_target]), **f32),
+                          torch.as_tensor(np.repeat([s for _, _, s in per_target], nh)[:, None], **f32))
+    goal, goal_w = pts.repeat_interleave(nh, 0), wts.repeat_interleave(nh, 0)  # (h, K, 3), (h, K)
+    free = _Free(start)
+    opt = torch.optim.Adam(free.global_params(), lr=lr)
+    losses = None
+    for step in range(iters + 1):
+        verts, _ = skin(**free.kwargs())
+        per_hyp = (_robust_l1(verts - goal) * goal_w).sum(1)
+        losses = per_hyp.detach()
+        if step == iters:
+            break
+        _set_lr(opt, _lr_at(step, iters, lr))
+        opt.zero_grad(set_to_none=True)
+        per_hyp.sum().backward()  # no term couples two hypotheses: each gradient is its own loss's
+        opt.step()
+    losses = losses.view(b, nh)
+    best = losses.argmin(1) + torch.arange(b, device=losses.device) * nh
+    kw = free.kwargs()
+    out = BodyParams(**{name: v[best].detach().clone() for name, v in kw.items()})
+    return out, losses.cpu().numpy()
+
+
 def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
                       iters: int = 40, lr: float = 0.03, return_all: bool = False,
                       point_weights: torch.Tensor | None = None) -> BodyParams | tuple[BodyParams, np.ndarray]:
@@ -288,99 +366,123 @@ def initial_alignment(body_model: BodyModel, template_indices: np.ndarray, point
     the body's own up axis, and pure rotations by k x 90 deg about +Y (upright bodies) at the Umeyama scale.
     Returns the best as ``BodyParams`` (betas and pose zero) on ``points``' device; with ``return_all`` also
     the (8,) final losses of the hypotheses. ``point_weights`` (690,) weight the data term (see
-    ``fit_to_points``).
+    ``fit_to_points``). ``initial_alignment_batch`` of one target.
     """
-    device = points.device
-    pts = points.detach().to(torch.float32)
-    wts = _normalised_weights(point_weights, len(pts), device)
-    skin = Skinner(body_model, template_indices, device=device)
-    rest = skin.v_template.cpu().numpy().astype(np.float64)  # rest pose, mean shape: LBS is the identity
-    dst = pts.cpu().numpy().astype(np.float64)
-    s, rot, _ = umeyama(rest, dst)
-    hyps = [rot @ _rot_y(k * math.pi / 2) for k in range(4)] + [_rot_y(k * math.pi / 2) for k in range(4)]
-    j0 = skin.j_template[0].cpu().numpy().astype(np.float64)
-    orient, transl = [], []
-    for r in hyps:
-        t = dst.mean(0) - s * r @ rest.mean(0)
-        # BodyModel rotates about the root joint J0, then scales about the origin, then translates.
-        transl.append(t + s * (r @ j0 - j0))
-        orient.append(Rotation.from_matrix(r).as_rotvec())
-    h = len(hyps)
-    start = _batch_params(torch.zeros(h, skin.num_betas, device=device), torch.zeros(h, NUM_BODY_POSE, device=device),
-                          torch.as_tensor(np.array(orient), dtype=torch.float32, device=device),
-                          torch.as_tensor(np.array(transl), dtype=torch.float32, device=device),
-                          torch.full((h, 1), s, dtype=torch.float32, device=device))
-    free = _Free(start)
-    opt = torch.optim.Adam(free.global_params(), lr=lr)
-    losses = None
-    for step in range(iters + 1):
-        verts, _ = skin(**free.kwargs())
-        per_hyp = (_robust_l1(verts - pts[None]) * wts).sum(1)
-        losses = per_hyp.detach()
-        if step == iters:
-            break
-        _set_lr(opt, _lr_at(step, iters, lr))
-        opt.zero_grad(set_to_none=True)
-        per_hyp.sum().backward()
-        opt.step()
-    best = int(torch.argmin(losses))
-    out = free.params(best)
-    return (out, losses.cpu().numpy()) if return_all else out
+    out, losses = initial_alignment_batch(body_model, template_indices, points[None], iters, lr,
+                                          None if point_weights is None else point_weights[None])
+    return (out, losses[0]) if return_all else out
 
 
-def _normalised_weights(weights: torch.Tensor | None, n: int, device) -> torch.Tensor:
-    """(n,) float32 weights summing to 1 (uniform when ``weights`` is None), so weighted sums are means."""
+def _normalised_weights_batch(weights: torch.Tensor | None, b: int, n: int, device) -> torch.Tensor:
+    """(b, n) float32 weights, each row of ``weights`` (b, n) clamped at 0 and scaled to sum 1 (uniform when
+    None), so weighted sums are means."""
     if weights is None:
-        return torch.full((n,), 1.0 / n, device=device)
+        return torch.full((b, n), 1.0 / n, device=device)
     w = torch.as_tensor(weights, dtype=torch.float32, device=device).clamp_min(0)
-    return w / w.sum().clamp_min(1e-12)
+    return w / w.sum(-1, keepdim=True).clamp_min(1e-12)
 
 
-def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float, w_scale: float,
-                 irls: int = 3, delta: float = 0.005, point_weights: torch.Tensor | None = None) -> None:
-    """Closed-form (IRLS for the L1 data term) update of scale, betas and transl for the current pose, in place.
-
-    For a fixed pose and orientation the model's vertices are affine in betas, so the output
-    ``s (v0 + D betas) + t = s v0 + D c + t`` is linear in (s, c = s betas, t): a 14-unknown weighted least
-    squares with ridge terms standing in for the regularisers. This is the direction plain gradient steps crawl
-    along (size is shared between scale and betas), so a few solves during the fit save hundreds of steps.
-    """
+def _shape_solution(skin: Skinner, body_pose: torch.Tensor, global_orient: torch.Tensor, pts: torch.Tensor,
+                    w_betas: float, w_scale: float, irls: int = 3, delta: float = 0.005,
+                    point_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, 4 + L) float64 (s, c = s betas (L), t (3)) of the closed-form shape fit of B bodies posed by
+    body_pose (B, 69) and global_orient (B, 3) to pts (B, K, 3), point_weights (B, K) or None (see
+    ``_solve_shape``). One batched least squares per IRLS round: LAPACK solves each matrix on its own."""
     with torch.no_grad():
         nb = skin.num_betas
         dev = pts.device
+        b, k = pts.shape[:2]
         basis = torch.cat([torch.zeros(1, nb, device=dev), torch.eye(nb, device=dev)])  # (1 + L, L)
-        rep = lambda x: x.detach().expand(nb + 1, -1)
-        verts, _ = skin(basis, rep(free.body_pose), rep(free.global_orient), torch.zeros(nb + 1, 3, device=dev),
-                        torch.ones(nb + 1, 1, device=dev))
-        v0 = verts[0].double()  # (K, 3)
-        dirs = (verts[1:] - verts[:1]).double().permute(1, 2, 0)  # (K, 3, L)
-        k = v0.shape[0]
-        eye = torch.eye(3, dtype=torch.float64, device=dev).expand(k, 3, 3)
-        a = torch.cat([v0[..., None], dirs, eye], dim=2).reshape(3 * k, nb + 4)  # unknowns (s, c, t)
-        b = pts.double().reshape(-1)
+        rep = lambda x: x.detach().repeat_interleave(nb + 1, 0)  # each body's pose once per basis shape
+        verts, _ = skin(basis.repeat(b, 1), rep(body_pose), rep(global_orient),
+                        torch.zeros(b * (nb + 1), 3, device=dev), torch.ones(b * (nb + 1), 1, device=dev))
+        verts = verts.view(b, nb + 1, k, 3)
+        v0 = verts[:, 0].double()  # (B, K, 3)
+        dirs = (verts[:, 1:] - verts[:, :1]).double().permute(0, 2, 3, 1)  # (B, K, 3, L)
+        eye = torch.eye(3, dtype=torch.float64, device=dev).expand(b, k, 3, 3)
+        a = torch.cat([v0[..., None], dirs, eye], dim=3).reshape(b, 3 * k, nb + 4)  # unknowns (s, c, t)
+        rhs_pts = pts.double().reshape(b, -1)
         # ridge rows: sqrt(w) (s - 1), sqrt(w) c (~ s betas), scaled to the mean-distance data term
         reg = torch.zeros(nb + 1, nb + 4, dtype=torch.float64, device=dev)
         reg[0, 0] = math.sqrt(w_scale)
         reg[1:, 1:nb + 1] = math.sqrt(w_betas) * torch.eye(nb, dtype=torch.float64, device=dev)
         reg_b = torch.zeros(nb + 1, dtype=torch.float64, device=dev)
         reg_b[0] = math.sqrt(w_scale)
-        prior_w = _normalised_weights(point_weights, k, dev).double() * k  # mean 1
-        wts = torch.ones(k, dtype=torch.float64, device=dev)
+        prior_w = _normalised_weights_batch(point_weights, b, k, dev).double() * k  # mean 1
+        wts = torch.ones(b, k, dtype=torch.float64, device=dev)
         x = None
         for _ in range(irls):
             # weighted LS of sum_i w_i |r_i|^2 / (2 delta K) approximates the mean L1 term
-            sw = (wts * prior_w / (k * delta)).sqrt().repeat_interleave(3)
-            lhs = torch.cat([a * sw[:, None], reg])
-            rhs = torch.cat([b * sw, reg_b])
-            x = torch.linalg.lstsq(lhs, rhs[:, None]).solution[:, 0]
-            res = (a @ x - b).view(k, 3).norm(dim=1)
+            sw = (wts * prior_w / (k * delta)).sqrt().repeat_interleave(3, dim=1)  # (B, 3K)
+            lhs = torch.cat([a * sw[..., None], reg.expand(b, -1, -1)], dim=1)
+            rhs = torch.cat([rhs_pts * sw, reg_b.expand(b, -1)], dim=1)
+            x = torch.linalg.lstsq(lhs, rhs[..., None]).solution[..., 0]  # (B, 4 + L)
+            res = ((a @ x[..., None])[..., 0] - rhs_pts).view(b, k, 3).norm(dim=-1)
             wts = delta / torch.clamp(res, min=delta)
-        s_new = float(x[0])
-        if not (0.2 < s_new < 5.0) or not math.isfinite(s_new):
-            return  # degenerate (e.g. collapsed points): keep the gradient-based estimate
-        free.log_scale.fill_(math.log(s_new))
-        free.betas.copy_((x[1:nb + 1] / s_new).float()[None])
-        free.transl.copy_(x[nb + 1:].float()[None])
+        return x
+
+
+def _solve_shape(skin: Skinner, free: "_Free", pts: torch.Tensor, w_betas: float, w_scale: float,
+                 irls: int = 3, delta: float = 0.005, point_weights: torch.Tensor | None = None) -> None:
+    """Closed-form (IRLS for the L1 data term) update of scale, betas and transl of each of the B bodies of
+    ``free`` for its current pose, in place; pts (B, K, 3), point_weights (B, K) or None.
+
+    For a fixed pose and orientation the model's vertices are affine in betas, so the output
+    ``s (v0 + D betas) + t = s v0 + D c + t`` is linear in (s, c = s betas, t): a 14-unknown weighted least
+    squares with ridge terms standing in for the regularisers. This is the direction plain gradient steps crawl
+    along (size is shared between scale and betas), so a few solves during the fit save hundreds of steps.
+    """
+    nb = skin.num_betas
+    x = _shape_solution(skin, free.body_pose, free.global_orient, pts, w_betas, w_scale, irls, delta,
+                        point_weights)
+    with torch.no_grad():
+        for i, row in enumerate(x):
+            s_new = float(row[0])
+            if not (0.2 < s_new < 5.0) or not math.isfinite(s_new):
+                continue  # degenerate (e.g. collapsed points): keep this body's gradient-based estimate
+            free.log_scale[i].fill_(math.log(s_new))
+            free.betas[i].copy_((row[1:nb + 1] / s_new).float())
+            free.transl[i].copy_(row[nb + 1:].float())
+
+
+def _fit_energy(skin: Skinner, free: "_Free", pts: torch.Tensor, wts: torch.Tensor, prior: PosePrior,
+                w: dict[str, float], prior_scale: float, smooth: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-body energy of ``fit_to_points`` for the B bodies of ``free``: pts (B, K, 3), normalised wts (B, K)
+    -> (energy (B,), prior energy (B,)); the prior's weight is ``prior_scale`` x w["prior"] (the anneal)."""
+    kw = free.kwargs()
+    verts, _ = skin(**kw)
+    data = (_robust_l1(verts - pts, eps=smooth) * wts).sum(1)
+    prior_e = prior(kw["body_pose"])
+    energy = (data + prior_scale * w["prior"] * prior_e + w["betas"] * (kw["betas"] ** 2).sum(-1)
+              + w["scale"] * (free.log_scale ** 2).sum(-1))
+    return energy, prior_e
+
+
+def _lbfgs_polish(skin: Skinner, free: "_Free", pts: torch.Tensor, wts: torch.Tensor, prior: PosePrior,
+                  w: dict[str, float], smooth: float, max_iter: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """L-BFGS (strong Wolfe) on all parameters of a one-body ``free`` (pts (1, K, 3), wts (1, K)), in place.
+    Returns (L-BFGS's loss: that of its first evaluation, the prior energy of its last), both scalars.
+
+    Per body, not batched: its line search and curvature history are over the whole parameter vector, so one
+    run of batch B would couple the bodies."""
+    lbfgs = torch.optim.LBFGS(free.parameters(), lr=1.0, max_iter=max_iter, history_size=20,
+                              line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+    last: dict[str, torch.Tensor] = {}
+
+    def closure():
+        lbfgs.zero_grad(set_to_none=True)
+        e, last["prior"] = _fit_energy(skin, free, pts, wts, prior, w, 1.0, smooth)
+        e = e[0]
+        e.backward()
+        return e
+
+    loss = lbfgs.step(closure)
+    return loss, last["prior"][0]
+
+
+def _prior_anneal(step: int, iters: int) -> float:
+    """The prior weight's factor at Adam step ``step`` of ``iters``: 10 at the start, 1 from half-way on."""
+    return 1.0 + 9.0 * max(0.0, 1.0 - step / (0.5 * iters))
 
 
 def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor, prior: PosePrior,
@@ -407,59 +509,77 @@ def fit_to_points(body_model: BodyModel, template_indices: np.ndarray, points: t
 
     ``smooth`` (m) smooths the per-point norm at 0. Returns (params on ``points``' device, info) with info keys
     "loss", "data" (final mean point distance, m), "prior" (energy), "seconds", "hypothesis_losses".
+    ``fit_to_points_batch`` of one target.
+    """
+    [(params, info)] = fit_to_points_batch(body_model, template_indices, points[None], prior, iters, weights, lr,
+                                           None if init is None else [init], global_iters, betas_lr_mult,
+                                           lbfgs_iters, smooth, shape_solves,
+                                           None if point_weights is None else point_weights[None])
+    return params, info
+
+
+def fit_to_points_batch(body_model: BodyModel, template_indices: np.ndarray, points: torch.Tensor,
+                        prior: PosePrior, iters: int = 400, weights: dict[str, float] | None = None,
+                        lr: float = 0.03, init: list[BodyParams] | None = None, global_iters: int = 40,
+                        betas_lr_mult: float = 5.0, lbfgs_iters: int = 100, smooth: float = 1e-6,
+                        shape_solves: tuple[float, ...] = (0.3, 0.6),
+                        point_weights: torch.Tensor | None = None) -> list[tuple[BodyParams, dict]]:
+    """``fit_to_points`` of B targets points (B, K, 3) at once, each with its own body; point_weights (B, K)
+    or None, ``init`` one BodyParams (batch 1) per target or None.
+
+    The alignment and the Adam stage are one optimisation of batch B: the loss is the sum of the bodies' own
+    energies, so each body's gradient is exactly its own, and Adam is elementwise, so this is B independent fits
+    (up to float32 summation order) at about the per-step overhead (autograd, Adam, Python) of one. The shape
+    solves are one batched least squares; L-BFGS (``lbfgs_iters`` > 0) runs per target (``_lbfgs_polish``).
+    Returns per target (params on ``points``' device, info) as ``fit_to_points``; "seconds" is its share (1/B)
+    of the call's wall time, "batch_seconds" the whole call's and "batch_size" B.
     """
     t0 = time.perf_counter()
     w = {**FIT_WEIGHTS, **(weights or {})}
     device = points.device
     pts = points.detach().to(torch.float32)
+    if pts.ndim != 3 or pts.shape[-1] != 3:
+        raise ValueError(f"points must be (B, K, 3), got {tuple(pts.shape)}")
+    b, k = pts.shape[:2]
+    if init is not None and len(init) != b:
+        raise ValueError(f"need one init per target, got {len(init)} for {b} targets")
+    wts = _normalised_weights_batch(point_weights, b, k, device)
     hyp_losses = None
-    wts = _normalised_weights(point_weights, len(pts), device)
     if init is None:
-        init, hyp_losses = initial_alignment(body_model, template_indices, pts, iters=global_iters,
-                                             return_all=True, point_weights=wts)
+        start, hyp_losses = initial_alignment_batch(body_model, template_indices, pts, iters=global_iters,
+                                                    point_weights=wts)
+    else:
+        start = _stack_params(init, device)
     skin = Skinner(body_model, template_indices, device=device)
     prior = _on(prior, device)
-    free = _Free(init.to(device))
-    terms: dict[str, torch.Tensor] = {}
+    free = _Free(start)
 
-    def energy(anneal: float) -> torch.Tensor:
-        kw = free.kwargs()
-        verts, _ = skin(**kw)
-        terms["data"] = (_robust_l1(verts[0] - pts, eps=smooth) * wts).sum()
-        terms["prior"] = prior(kw["body_pose"])[0]
-        return (terms["data"] + anneal * w["prior"] * terms["prior"] + w["betas"] * (kw["betas"] ** 2).sum()
-                + w["scale"] * (free.log_scale ** 2).sum())
-
-    loss = torch.zeros(())
+    losses = prior_e = torch.zeros(b)
     opt = torch.optim.Adam(free.groups(betas_lr_mult), lr=lr)
     solve_steps = {int(f * iters) for f in shape_solves}
     for step in range(iters):
         if step in solve_steps:
             _solve_shape(skin, free, pts, w["betas"], w["scale"], point_weights=wts)
         _set_lr(opt, _lr_at(step, iters, lr))
-        loss = energy(1.0 + 9.0 * max(0.0, 1.0 - step / (0.5 * iters)))
+        losses, prior_e = _fit_energy(skin, free, pts, wts, prior, w, _prior_anneal(step, iters), smooth)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        losses.sum().backward()  # no term couples two bodies: each body's gradient is its own energy's
         opt.step()
+    losses, prior_e = [float(x) for x in losses.detach()], [float(x) for x in prior_e.detach()]
     if lbfgs_iters > 0:
-        lbfgs = torch.optim.LBFGS(free.parameters(), lr=1.0, max_iter=lbfgs_iters, history_size=20,
-                                  line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure():
-            lbfgs.zero_grad(set_to_none=True)
-            e = energy(1.0)
-            e.backward()
-            return e
-
-        loss = lbfgs.step(closure)
-    prior_e = terms.get("prior", torch.zeros(()))
-    params = free.params()
+        for i in range(b):
+            one = free.row(i)
+            loss_i, prior_i = _lbfgs_polish(skin, one, pts[i:i + 1], wts[i:i + 1], prior, w, smooth, lbfgs_iters)
+            losses[i], prior_e[i] = float(loss_i.detach()), float(prior_i.detach())
+            free.set_row(i, one)
     with torch.no_grad():
-        verts, _ = skin(**params.as_kwargs())
-        final = float((_robust_l1(verts[0] - pts) * wts).sum())
-    info = {"loss": float(loss.detach()), "data": final, "prior": float(prior_e.detach()), "seconds": time.perf_counter() - t0,
-            "hypothesis_losses": None if hyp_losses is None else hyp_losses.tolist()}
-    return params, info
+        verts, _ = skin(**free.kwargs())
+        final = (_robust_l1(verts - pts) * wts).sum(1)  # the plain mean distance, without ``smooth``
+    seconds = time.perf_counter() - t0
+    return [(free.params(i), {"loss": losses[i], "data": float(final[i]), "prior": prior_e[i],
+                              "seconds": seconds / b, "batch_seconds": seconds, "batch_size": b,
+                              "hypothesis_losses": None if hyp_losses is None else hyp_losses[i].tolist()})
+            for i in range(b)]
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -267,19 +267,22 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
     mistake the arms' axis for the front-back one (realval shape 20). For each turn the pristine field votes
     the 690 points from a subsample of the scan and a short body fit measures how well one plausible body
     explains them (mean distance, metres): a confused field votes points no body fits."""
+    from model.fitting import fit_to_points_batch
+
     net = engine.checkpoint.network
     sub = points[:: max(1, len(points) // max_points)]
-    out = []
     yaws = yaws or opts.screen_yaws
-    for yaw in np.arange(yaws) * (2 * np.pi / yaws):
+    turns = np.arange(yaws) * (2 * np.pi / yaws)
+    targets = []  # (690, 3) metric points voted at each turn
+    for yaw in turns:
         rot = orientation_matrix(yaw, tilt)
         vote = vote_template_points(net, encode_scan(net, points @ rot.T), sub @ rot.T)
-        target = torch.as_tensor(norm.normalized_to_metres(vote.points @ rot), dtype=torch.float32,
-                                 device=engine.device)
-        _, info = fit_to_points(engine.body_model, engine.checkpoint.template.indices, target, engine.prior,
-                                iters=60, lbfgs_iters=0, global_iters=20, shape_solves=(0.5,))
-        out.append((float(info["data"]), float(yaw)))
-    return sorted(out)
+        targets.append(norm.normalized_to_metres(vote.points @ rot))
+    # one fit of batch `yaws`: the same fits as one by one, at about the per-step overhead of one
+    fits = fit_to_points_batch(engine.body_model, engine.checkpoint.template.indices,
+                               torch.as_tensor(np.stack(targets), dtype=torch.float32, device=engine.device),
+                               engine.prior, iters=60, lbfgs_iters=0, global_iters=20, shape_solves=(0.5,))
+    return sorted((float(info["data"]), float(yaw)) for (_, info), yaw in zip(fits, turns))
 
 
 def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float = np.pi / 2) -> float | None:

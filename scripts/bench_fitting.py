@@ -3,6 +3,7 @@
     .venv/bin/python scripts/bench_fitting.py                # main table, 10 bodies
     .venv/bin/python scripts/bench_fitting.py --n 20 --compare   # plus optimiser / prior / NN / LBS comparisons
     .venv/bin/python scripts/bench_fitting.py --n 3 --coarse     # only: coarse passes one by one vs batched
+    .venv/bin/python scripts/bench_fitting.py --orient --reps 3  # only: orientation-screening fits, same
 
 Bodies: ``make_bodies(split="test")`` (held-out shapes, ``sample_poses`` poses, random yaw, scale 1). Errors are
 mean Euclidean distances over all 13,718 vertices against the true mesh; orientation error is the geodesic
@@ -13,6 +14,11 @@ every pose value and a 4 cm translation error. Runs on CPU with ``--threads`` to
 surface vertex, 3,000 scan points) from 7 starts per body (the truth plus N(0, 0.1 rad) pose and 3 cm
 translation errors; 4 part-constrained, 3 label-free, as the fit and 3 arm restarts give), each by its own
 ``refine_chamfer`` call and all in one ``refine_chamfer_batch`` call; parts are the template's 16 segments.
+
+``--orient``: ``stage_orient``'s 8 short fits (60 Adam steps, 20 alignment steps, one shape solve, no L-BFGS)
+on one synthetic scan (the first of ``--n`` held-out bodies, 8,000 points, 2 mm noise): the shipped field
+votes the 690 points at each of 8 yaws as the pipeline does, then the 8 fits run one ``fit_to_points`` call
+each and in one ``fit_to_points_batch`` call, alternately first, ``--reps`` times in the same process.
 """
 
 from __future__ import annotations
@@ -32,8 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.body_model import load_body_model  # noqa: E402
 from model.fitting import (  # noqa: E402
-    BodyParams, Skinner, _nearest, _nearest_cdist, fit_to_points, mesh_laplacian, posed_vertices, refine_chamfer,
-    refine_chamfer_batch, refine_detail)
+    BodyParams, Skinner, _nearest, _nearest_cdist, fit_to_points, fit_to_points_batch, mesh_laplacian,
+    posed_vertices, refine_chamfer, refine_chamfer_batch, refine_detail)
 from model.pose_prior import build_pose_prior, load_pose_prior  # noqa: E402
 from model.synthetic import ScanOptions, make_bodies, make_scan, sample_poses  # noqa: E402
 from model.template import build_template, vertex_segments  # noqa: E402
@@ -142,6 +148,64 @@ def coarse_rows(bm, tp, prior, bodies, rng, num_starts=7):
             f"{np.mean(seq) / np.mean(bat):.2f}x faster; results apart by {max(diff) * 1000:.3f} mm at most |"]
 
 
+SCREEN = {"iters": 60, "lbfgs_iters": 0, "global_iters": 20, "shape_solves": (0.5,)}  # as stage_orient
+
+
+def screening_targets(body, rng, yaws=8):
+    """The engine, yaws (8,) and (8, 690, 3) metric points the shipped field votes for a scan of ``body``
+    turned to each yaw, as ``stage_orient`` makes them."""
+    from model.nficp import encode_scan, vote_template_points
+    from model.pipeline import (RegistrationOptions, load_engine, orientation_matrix, stage_isolate_body,
+                                stage_working_points)
+    from model.scan_io import Scan
+
+    engine = load_engine(device="cpu")
+    scan = make_scan(body, ScanOptions(num_points=8000, noise=0.002), rng)
+    mask, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), RegistrationOptions())
+    pts = stage_working_points(norm.apply(scan.points[mask]))
+    sub = pts[:: max(1, len(pts) // 2000)]
+    net, turns, targets = engine.checkpoint.network, np.arange(yaws) * (2 * np.pi / yaws), []
+    vote_template_points(net, encode_scan(net, pts), sub)  # untimed: the first network call pays one-off costs
+    t = time.perf_counter()
+    for yaw in turns:
+        rot = orientation_matrix(yaw)
+        vote = vote_template_points(net, encode_scan(net, pts @ rot.T), sub @ rot.T)
+        targets.append(norm.normalized_to_metres(vote.points @ rot))
+    votes_s = time.perf_counter() - t
+    return engine, turns, torch.as_tensor(np.stack(targets), dtype=torch.float32), votes_s
+
+
+def orient_rows(body, rng, reps=3):
+    """Seconds for the 8 screening fits of one scan one by one and batched (interleaved, ``reps`` each), and
+    how far apart their results and rankings are."""
+    threads = torch.get_num_threads()
+    engine, turns, targets, votes_s = screening_targets(body, rng)
+    torch.set_num_threads(threads)  # load_engine applies NFICP_THREADS; time at the bench's --threads
+    bm, idx, prior = engine.body_model, engine.checkpoint.template.indices, engine.prior
+    runs = {"one by one": lambda: [fit_to_points(bm, idx, t, prior, **SCREEN) for t in targets],
+            "batched": lambda: fit_to_points_batch(bm, idx, targets, prior, **SCREEN)}
+    times = {k: [] for k in runs}
+    results = {}
+    for r in range(reps):
+        for name in (list(runs) if r % 2 == 0 else list(runs)[::-1]):  # alternate who goes first
+            t = time.perf_counter()
+            results[name] = runs[name]()
+            times[name].append(time.perf_counter() - t)
+    seq, bat = results["one by one"], results["batched"]
+    data_gap = max(abs(a[1]["data"] - b[1]["data"]) for a, b in zip(seq, bat))
+    vert_gap = max(float((posed_vertices(bm, a[0]) - posed_vertices(bm, b[0])).norm(dim=-1).max())
+                   for a, b in zip(seq, bat))
+    rank = lambda fits: [round(float(y), 3) for _, y in sorted(zip([i["data"] for _, i in fits], turns))]
+    same = rank(seq) == rank(bat)
+    ratio = np.mean(times["one by one"]) / np.mean(times["batched"])
+    return [f"| votes at the 8 yaws (not batched, unchanged) | {votes_s:.2f} | | |",
+            *(f"| 8 screening fits, {k} | {np.mean(v):.2f} | {np.min(v):.2f} | {', '.join(f'{x:.2f}' for x in v)} |"
+              for k, v in times.items()),
+            f"| | {ratio:.2f}x faster | | data apart by {data_gap:.1e} m, vertices by {vert_gap:.1e} m at most; "
+            f"ranking {'the same' if same else 'DIFFERENT'} "
+            f"(best yaw {rank(bat)[0]:.2f} rad) |"]
+
+
 def detail_rows(bm, bodies, rng, weights=(10.0, 0.0)):
     rows = []
     lap = mesh_laplacian(bm.faces, bm.num_vertices)
@@ -194,6 +258,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compare", action="store_true", help="also optimiser, prior, NN and LBS comparisons")
     ap.add_argument("--coarse", action="store_true", help="only the coarse passes, one by one vs batched")
+    ap.add_argument("--orient", action="store_true", help="only the orientation-screening fits, one by one vs "
+                    "batched (loads the shipped checkpoint)")
+    ap.add_argument("--reps", type=int, default=3, help="--orient: timed runs of each variant")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     bm = load_body_model()
@@ -202,6 +269,11 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     bodies = make_bodies(bm, args.n, rng, split="test")
     print(f"{args.n} held-out bodies, torch threads {args.threads}\n")
+    if args.orient:
+        print("| orientation screening, one scan | mean s | min s | runs s / notes |")
+        print("|---|---|---|---|")
+        print("\n".join(orient_rows(bodies[0], rng, args.reps)), flush=True)
+        return
     if args.coarse:
         print("| coarse passes per body | mean s | max s | notes |")
         print("|---|---|---|---|")
