@@ -17,12 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from model.body_model import BodyModel
 from model.fitting import BodyParams, Skinner, _surface_indices
-from model.synthetic import _ELBOW_AXIS
+from model.synthetic import _ELBOW_AXIS, STRAIGHT_ELBOW
 
 
 @dataclass(frozen=True)
@@ -31,17 +33,21 @@ class Limb:
     root: int  # SMPL joint (1..23) whose rotation points the limb: shoulder or hip
     middle: int  # the joint it bends at: elbow or knee
     bend_axis: tuple[float, float, float]  # the middle joint's flexion axis in its own frame (rest pose)
+    bends: tuple[float, ...]  # flexions (radians about bend_axis) the search tries at the middle joint
 
 
 # SMPL joints: 1/2 hips, 4/5 knees, 16/17 shoulders, 18/19 elbows. The knee flexes about +x; the elbow about
 # the axis that swings the forearm forward from the rest A pose (``_ELBOW_AXIS``, keyed by body_pose row).
-LIMBS = (
-    Limb("left_leg", 1, 4, (1.0, 0.0, 0.0)),
-    Limb("right_leg", 2, 5, (1.0, 0.0, 0.0)),
-    Limb("left_arm", 16, 18, tuple(float(x) for x in _ELBOW_AXIS[17])),
-    Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18])),
-)
+# The rest knee is straight; the rest elbow is bent 43 degrees, so the arms also try it straight
+# (``STRAIGHT_ELBOW``): an arm raised straight up is otherwise never a candidate (realval shape 36).
 BENDS = (0.0, 1.0, 2.0)  # radians at the middle joint
+ARM_BENDS = (STRAIGHT_ELBOW,) + BENDS
+LIMBS = (
+    Limb("left_leg", 1, 4, (1.0, 0.0, 0.0), BENDS),
+    Limb("right_leg", 2, 5, (1.0, 0.0, 0.0), BENDS),
+    Limb("left_arm", 16, 18, tuple(float(x) for x in _ELBOW_AXIS[17]), ARM_BENDS),
+    Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18]), ARM_BENDS),
+)
 TWISTS = (0.0, np.pi / 2, np.pi, -np.pi / 2)  # about the bone, for the candidates aimed at the scan
 
 
@@ -95,23 +101,39 @@ def aimed_candidates(rest_direction: np.ndarray, bend_axis: np.ndarray, targets:
 
 
 def directions_to_unexplained(root: np.ndarray, reach: float, scan: np.ndarray, rest_distance: np.ndarray,
-                              count: int = 3, unexplained: float = 0.08, min_points: int = 10) -> np.ndarray:
+                              count: int = 3, unexplained: float = 0.08, min_points: int = 10,
+                              link: float = 0.05) -> np.ndarray:
     """(E <= count, 3) unit directions from a limb's root joint ``root`` (3,) to the scan points (N, 3) that
     the rest of the body leaves unexplained (``rest_distance`` (N,) > ``unexplained`` metres) within
-    ``reach`` of it: their mean direction weighted by that distance (the farthest points are the surest
-    limb), then the directions farthest from those chosen (greedy). Empty when fewer than ``min_points``
-    such points.
+    ``reach`` of it. Those points are split into pieces (points within ``link`` of each other are one piece);
+    each piece of ``min_points`` or more, largest first, gives its mean direction weighted by that distance
+    (the farthest points are the surest limb); the directions farthest from those chosen (greedy) fill the
+    rest. Empty when fewer than ``min_points`` such points.
 
     The grid of ``limb_candidates`` is ~30 degrees apart, and a straight arm 12 degrees off its scan scores
-    worse than one laid along the torso; these point the bone at what the scan has there."""
+    worse than one laid along the torso; these point the bone at what the scan has there. One mean over all
+    the open points points at none of them when the scan has two limbs open (realval shape 36: an arm raised
+    straight up and the other forearm held out), hence the pieces."""
     offsets = np.asarray(scan, np.float64) - np.asarray(root, np.float64)
     dist = np.linalg.norm(offsets, axis=1)
     pick = (np.asarray(rest_distance) > unexplained) & (dist < reach) & (dist > 1e-6)
     if pick.sum() < min_points:
         return np.zeros((0, 3))
     dirs = offsets[pick] / dist[pick, None]
-    mean = (dirs * np.asarray(rest_distance)[pick, None]).sum(0)
-    chosen = [mean / np.linalg.norm(mean)] if np.linalg.norm(mean) > 1e-6 else [dirs[0]]
+    weight = np.asarray(rest_distance)[pick]
+    pairs = cKDTree(np.asarray(scan, np.float64)[pick]).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(dirs), len(dirs)))
+    _, piece = connected_components(graph, directed=False)
+    sizes = np.bincount(piece)
+    chosen = []
+    for p in np.argsort(-sizes, kind="stable")[:count]:
+        if sizes[p] < min_points:
+            break
+        mean = (dirs[piece == p] * weight[piece == p, None]).sum(0)
+        if np.linalg.norm(mean) > 1e-6:
+            chosen.append(mean / np.linalg.norm(mean))
+    if not chosen:
+        chosen = [dirs[0]]
     while len(chosen) < min(count, len(dirs)):
         gap = (dirs @ np.array(chosen).T).max(1)  # cosine to the nearest chosen direction
         chosen.append(dirs[int(np.argmin(gap))])
@@ -212,7 +234,7 @@ def _rest_direction(skin: Skinner, betas: torch.Tensor, root: int, middle: int) 
 
 
 def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.Tensor, direction: str = "both",
-                 limbs: tuple[Limb, ...] = LIMBS, directions: int = 48, bends: tuple[float, ...] = BENDS,
+                 limbs: tuple[Limb, ...] = LIMBS, directions: int = 48, bends: tuple[float, ...] | None = None,
                  vertex_stride: int = 4, max_scan_points: int = 2000, cap: float = 0.3,
                  local_steps: tuple[float, ...] = (0.25, 0.12, 0.06), polish: int = 4,
                  min_separation: float = 0.6, min_gain: float = 0.002, open_distance: float = 0.03,
@@ -220,7 +242,8 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
     """Greedy discrete search: for each limb in turn, the root/middle joint rotations under which the limb
     best explains the scan (N, 3), metres (``limb_score``; the limb's own term is measured against the scan
     points more than ``open_distance`` from the rest of the body). Candidates: the current ones, the grid
-    (``limb_candidates``) and the bone aimed at the scan points the rest of the body leaves unexplained
+    (``limb_candidates``, at each of the limb's ``bends`` unless ``bends`` is given) and the bone aimed at the
+    scan points the rest of the body leaves unexplained
     (``directions_to_unexplained``, ``aimed_candidates``). The ``polish`` best whose root rotations are at
     least ``min_separation`` radians apart (``distinct_best``) and the best of each aimed direction are
     polished by a pattern search; the best of those that lower the mean scan -> body distance by
@@ -305,8 +328,9 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         to_parent = parent_rotation(parents, best.global_orient[0].cpu().numpy(), best.body_pose[0].cpu().numpy(),
                                     limb.root).inv()
         rest_dir = _rest_direction(skin, best.betas, limb.root, limb.middle)
-        grid_root, grid_middle = limb_candidates(rest_dir, axis, directions, bends)
-        aimed_root, aimed_middle = aimed_candidates(rest_dir, axis, to_parent.apply(seen), bends) if len(seen) \
+        limb_bends = limb.bends if bends is None else bends
+        grid_root, grid_middle = limb_candidates(rest_dir, axis, directions, limb_bends)
+        aimed_root, aimed_middle = aimed_candidates(rest_dir, axis, to_parent.apply(seen), limb_bends) if len(seen) \
             else (np.zeros((0, 3)), np.zeros((0, 3)))
         root_rv, middle_rv = np.concatenate([grid_root, aimed_root]), np.concatenate([grid_middle, aimed_middle])
         poses, scores = scored(root_rv, middle_rv, best.body_pose)
@@ -314,7 +338,7 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         tops = distinct_best(scores[1:], root_rv, polish, min_separation) + 1  # row 0 of poses is the start
         # the best twist and bend of each direction towards the scan's unexplained points is polished too,
         # however it ranks: a limb there is what the scan shows
-        per_aim = len(TWISTS) * len(bends)
+        per_aim = len(TWISTS) * len(limb_bends)
         aimed = scores[1 + len(grid_root):].reshape(-1, per_aim)
         tops = np.union1d(tops, 1 + len(grid_root) + np.arange(len(aimed)) * per_aim + aimed.argmin(1))
 

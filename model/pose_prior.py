@@ -4,7 +4,8 @@ The mixture is fitted by a small, deterministic EM (numpy) on poses drawn from `
 (the same anatomically bounded sampler the data uses, key poses included), in the spirit of the mixture prior of
 Pavlakos et al. (2019) that the paper's fit uses. The hinge penalises each rotation-vector component beyond
 ``POSE_LOW``/``POSE_HIGH`` widened by a margin; the elbows are measured in their own frame: flexion about the
-forearm's swing axis (``_ELBOW_AXIS``) may reach 2 rad, the rest must stay in the elbow's small box.
+forearm's swing axis (``_ELBOW_AXIS``) may range from a straight arm to 2 rad, the rest must stay in the
+elbow's small box.
 
 Energy (per pose, ``PosePrior.forward``)::
 
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from model.body_model import NUM_BODY_POSE
-from model.synthetic import _ELBOW_AXIS, POSE_HIGH, POSE_LOW, sample_poses
+from model.synthetic import _ELBOW_AXIS, POSE_HIGH, POSE_LOW, STRAIGHT_ELBOW, sample_poses
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_POSE_PRIOR = ASSETS / "pose_prior.npz"
@@ -34,8 +35,10 @@ DEFAULT_COMPONENTS = 8
 #: Rotation-vector slack (rad) beyond the sampler's bounds before the hinge starts.
 DEFAULT_MARGIN = 0.1
 DEFAULT_HINGE_WEIGHT = 1000.0
-#: Elbow flexion range (rad) about ``_ELBOW_AXIS``, as in ``sample_poses``.
-ELBOW_FLEXION = (0.0, 2.0)
+#: Elbow flexion range (rad) about ``_ELBOW_AXIS`` the hinge leaves free: from the straight arm to the
+#: sampler's 2 rad (until session 16 it started at 0, the rest pose's 43-degree bend, so no fit could
+#: straighten an arm).
+ELBOW_FLEXION = (STRAIGHT_ELBOW, 2.0)
 
 
 def _fit_gmm(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 60, var_floor: float = 1e-3,

@@ -49,6 +49,10 @@ POSE_LOW = np.array([[b[0] for b in j] for j in _JOINT_BOUNDS]).reshape(-1)
 POSE_HIGH = np.array([[b[1] for b in j] for j in _JOINT_BOUNDS]).reshape(-1)
 # Elbow flexion axes: the forearm, hanging down and out in the rest pose, swings forward (+Z).
 _ELBOW_AXIS = {17: np.array([-1.0, -1.0, 0.0]) / np.sqrt(2), 18: np.array([-1.0, 1.0, 0.0]) / np.sqrt(2)}
+# The rest pose's elbow is already bent (43 degrees between upper arm and forearm); this flexion about
+# ``_ELBOW_AXIS`` straightens it (~1 degree left). Real people hold their arms straight (T and A poses, an arm
+# raised straight up: realval shape 36), so the fit's prior and the limb search reach it (session 16).
+STRAIGHT_ELBOW = -0.75
 
 
 def _pose(**joints) -> np.ndarray:
@@ -106,6 +110,15 @@ TRAIN_EXTRA_POSES = {
     "floor_lean_back": _pose(j1=[-1.6, 0, 0.2], j2=[-1.6, 0, -0.2], j4=[0.2, 0, 0], j5=[0.2, 0, 0],
                              j16=[0.7, 0, 0.4], j17=[0.7, 0, -0.4], j3=[-0.2, 0, 0]),
     "arms_overhead": _pose(j16=[0, 0, 1.8], j17=[0, 0, -1.8], j13=[0, 0, 0.4], j14=[0, 0, -0.4]),
+    # Session 16: no key pose above had an arm straight up (at most 66 deg above horizontal) or a hand within
+    # 37 cm of the head, and on realval the field takes such a hand for the head (shapes 10, 36, 39). An arm
+    # points straight up by flexion and abduction together (85 deg here), within the joint bounds.
+    "arm_straight_up": _pose(j16=[-1.1, 0.1, 1.65], j13=[0, 0, 0.3], j17=[0, 0, -0.3]),
+    "arms_straight_up": _pose(j16=[-1.1, 0.1, 1.65], j17=[-1.1, -0.1, -1.65], j13=[0, 0, 0.3], j14=[0, 0, -0.3]),
+    "fist_above_head": _pose(j16=[-1.0, 0, 1.6], j13=[0, 0, 0.3], j18=_elbow(18, 1.0), j17=[0, 0, -0.5]),
+    "hand_beside_head": _pose(j16=[-0.5, 0, 1.3], j18=_elbow(18, 1.8), j1=[-0.3, 0, 0.1], j4=[0.4, 0, 0]),
+    "hands_on_head": _pose(j16=[-0.2, 0, 1.6], j17=[-0.2, 0, -1.6], j13=[0, 0, 0.3], j14=[0, 0, -0.3],
+                           j18=_elbow(18, 2.0), j19=_elbow(19, 2.0)),
 }
 
 # Left/right joint pairs (SMPL indices 1..23) for mirroring a pose across the body's sagittal plane.
@@ -125,7 +138,9 @@ def mirror_pose(pose: np.ndarray) -> np.ndarray:
 def sample_poses(n: int, rng: np.random.Generator, train_extras: bool = False) -> np.ndarray:
     """(n, 69) body poses: 45% key poses with jitter, 20% blends of two key poses, 35% uniform within the
     anatomical bounds (shrunk); half of them mirrored left <-> right, so asymmetric key poses come both ways.
-    ``train_extras`` adds ``TRAIN_EXTRA_POSES`` to the key poses (training data only)."""
+    ``train_extras`` adds ``TRAIN_EXTRA_POSES`` to the key poses and lets the elbows straighten (flexion from
+    ``STRAIGHT_ELBOW``, not from the rest pose's 43-degree bend) (training data only; the same draws, so the
+    held-out sets stay as they were)."""
     keys = np.stack(list(KEY_POSES.values()) + (list(TRAIN_EXTRA_POSES.values()) if train_extras else []))
     poses = np.empty((n, NUM_BODY_POSE))
     for i in range(n):
@@ -142,7 +157,7 @@ def sample_poses(n: int, rng: np.random.Generator, train_extras: bool = False) -
             pose = mirror_pose(pose)
         pose = np.clip(pose, POSE_LOW, POSE_HIGH)
         for j in (18, 19):  # elbow flexion about the forearm's swing axis (outside the per-axis box)
-            pose[(j - 1) * 3:j * 3] += _elbow(j, rng.uniform(0.0, 2.0))
+            pose[(j - 1) * 3:j * 3] += _elbow(j, rng.uniform(STRAIGHT_ELBOW if train_extras else 0.0, 2.0))
         poses[i] = pose
     return poses
 

@@ -238,6 +238,23 @@ def test_pose_prior_elbow_flexion_is_free_but_other_bends_are_not(prior):
     assert float(hinge[0]) == 0.0 and float(hinge[1]) > 0.5
 
 
+def test_pose_prior_lets_an_arm_straighten_but_not_bend_backwards(prior, bm):
+    # the rest elbow is bent 43 degrees; STRAIGHT_ELBOW straightens it (realval: arms held straight)
+    from model.synthetic import STRAIGHT_ELBOW
+
+    axis = torch.as_tensor(_ELBOW_AXIS[17], dtype=torch.float32)
+    pose = torch.zeros(2, 69)
+    pose[0, 51:54] = STRAIGHT_ELBOW * axis
+    pose[1, 51:54] = (STRAIGHT_ELBOW - 0.8) * axis  # bent the wrong way
+    hinge = prior.hinge_energy(pose)
+    assert float(hinge[0]) == 0.0 and float(hinge[1]) > 0.05
+    with torch.no_grad():
+        joints = bm(torch.zeros(1, 10), pose[:1], torch.zeros(1, 3), torch.zeros(1, 3), torch.ones(1, 1)).joints[0]
+    upper, fore = joints[18] - joints[16], joints[20] - joints[18]
+    bend = torch.rad2deg(torch.arccos(torch.dot(upper, fore) / upper.norm() / fore.norm()))
+    assert float(bend) < 8.0  # the arm is straight
+
+
 def test_pose_prior_build_is_deterministic_and_round_trips(tmp_path, monkeypatch):
     import model.pose_prior as pp
 

@@ -7,7 +7,8 @@ import numpy as np
 import torch
 
 from model.fitting import BodyParams, posed_vertices
-from model.limb_search import LIMBS, limb_candidates, search_limbs, sphere_directions
+from model.limb_search import LIMBS, directions_to_unexplained, limb_candidates, search_limbs, sphere_directions
+from model.synthetic import _ELBOW_AXIS, STRAIGHT_ELBOW
 
 
 def _params(pose: torch.Tensor) -> BodyParams:
@@ -92,6 +93,42 @@ def test_an_arm_raised_straight_up_is_found_though_an_arm_along_the_torso_lies_o
         assert "left_arm" in info["moved"], info
         err = np.linalg.norm(posed_vertices(body_model, found).numpy()[arm] - want[arm], axis=1).mean()
         assert err < 0.08, (lowered, err)
+
+
+def test_an_arm_held_straight_up_beside_another_open_limb_is_found(body_model):
+    # realval shape 36: one arm straight up (elbow straight), the other forearm held out in front, both arms
+    # of the start hanging at rest. The rest elbow is bent 43 degrees, so a straight arm needs the search's
+    # straight bend, and the two open pieces of scan each need their own aimed direction (their one mean
+    # direction points between them).
+    truth = torch.zeros(1, 69)
+    truth[0, 45:48] = torch.tensor([-1.1, 0.1, 1.65])  # left shoulder: arm straight up
+    truth[0, 51:54] = torch.as_tensor(_ELBOW_AXIS[17] * STRAIGHT_ELBOW, dtype=torch.float32)
+    truth[0, 48:51] = torch.tensor([-0.9, 0.0, 0.0])  # right arm forward
+    truth[0, 54:57] = torch.as_tensor(_ELBOW_AXIS[18] * 1.2, dtype=torch.float32)  # forearm bent up
+    scan = posed_vertices(body_model, _params(truth))[::3]
+    found, info = search_limbs(body_model, _params(torch.zeros(1, 69)), scan, "both")
+    assert "left_arm" in info["moved"], info
+    want, got = (posed_vertices(body_model, p).numpy() for p in (_params(truth), found))
+    arm = _chain_vertices(body_model, (18, 20, 22))  # left forearm and hand
+    # 1.6 cm; without the straight bend the forearm stays bent off the scan's (4.8 cm), and with one mean
+    # direction for both open pieces it came to 3.3 cm (session 16)
+    assert np.linalg.norm(got[arm] - want[arm], axis=1).mean() < 0.025
+
+
+def test_each_open_piece_of_scan_gets_its_own_direction():
+    rng = np.random.default_rng(0)
+    root = np.zeros(3)
+    up, side = np.array([0.0, 1.0, 0.0]), np.array([0.6, -0.8, 0.0])
+    pieces = [0.4 * d + 0.02 * rng.standard_normal((60, 3)) for d in (up, side)]
+    scan = np.concatenate(pieces + [np.array([[2.0, 0.0, 0.0]])])  # one point out of reach
+    rest_distance = np.full(len(scan), 0.2)
+    dirs = directions_to_unexplained(root, 0.6, scan, rest_distance)
+    assert len(dirs) == 3
+    for d in (up, side):
+        assert (dirs @ d).max() > np.cos(np.deg2rad(8))  # some direction points at each piece
+    assert (dirs @ ((up + side) / np.linalg.norm(up + side))).max() < np.cos(np.deg2rad(15))
+    rest_distance[:] = 0.0  # the body explains everything: nothing to aim at
+    assert len(directions_to_unexplained(root, 0.6, scan, rest_distance)) == 0
 
 
 def test_parent_rotation_turns_a_rest_bone_as_the_posed_skeleton_does(body_model):

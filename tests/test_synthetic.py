@@ -46,6 +46,32 @@ def test_training_extra_poses_reach_training_data_only():
     assert near_extra(train) > 0.04 > near_extra(plain) * 3
     assert (train[:, not_elbow] >= POSE_LOW[not_elbow] - 1e-9).all()
     assert (train[:, not_elbow] <= POSE_HIGH[not_elbow] + 1e-9).all()
+    # training arms also come straight (the rest elbow is bent 43 degrees); the held-out ones as before
+    from model.synthetic import _ELBOW_AXIS, STRAIGHT_ELBOW
+
+    def flexion(poses):
+        return np.stack([poses[:, j * 3:j * 3 + 3] @ a for j, a in _ELBOW_AXIS.items()], 1)
+
+    assert (flexion(train) < 0.5 * STRAIGHT_ELBOW).mean() > 0.1
+    assert (flexion(train) > STRAIGHT_ELBOW - 0.35).all()
+    assert (flexion(plain) > -0.35).all()
+
+
+def test_training_key_poses_raise_an_arm_straight_up_and_a_hand_beside_the_head(body_model):
+    # realval: a hand raised beside or above the head was taken for the head (shapes 10, 36, 39); no key pose
+    # before session 16 had an arm more than 66 degrees above horizontal or a wrist within 37 cm of the head
+    from model.synthetic import TRAIN_EXTRA_POSES
+
+    import torch
+
+    poses = torch.as_tensor(np.stack(list(TRAIN_EXTRA_POSES.values())), dtype=torch.float32)
+    n = len(poses)
+    with torch.no_grad():
+        joints = body_model(torch.zeros(n, 10), poses, torch.zeros(n, 3), torch.zeros(n, 3), torch.ones(n, 1)).joints
+    arm = joints[:, 20] - joints[:, 16]  # left shoulder -> wrist
+    elevation = np.degrees(np.arctan2(arm[:, 1], np.hypot(arm[:, 0], arm[:, 2])).numpy())
+    to_head = (joints[:, 20] - joints[:, 15]).norm(dim=1).numpy()
+    assert elevation.max() > 80 and to_head.min() < 0.2
 
 
 def test_scans_know_their_truth(body_model, rng):
