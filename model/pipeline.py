@@ -26,7 +26,7 @@ from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from model.clutter import clutter_mask
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
-from model.fitting import BodyParams, fit_to_points, refine_chamfer_batch, refine_detail
+from model.fitting import BodyParams, fit_to_points, fit_to_points_batch, refine_chamfer_batch, refine_detail
 from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, start_points, vertex_descent,
                          vote_template_points)
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
@@ -267,8 +267,6 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
     mistake the arms' axis for the front-back one (realval shape 20). For each turn the pristine field votes
     the 690 points from a subsample of the scan and a short body fit measures how well one plausible body
     explains them (mean distance, metres): a confused field votes points no body fits."""
-    from model.fitting import fit_to_points_batch
-
     net = engine.checkpoint.network
     sub = points[:: max(1, len(points) // max_points)]
     yaws = yaws or opts.screen_yaws
