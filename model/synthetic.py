@@ -18,6 +18,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from model.body_model import NUM_BODY_POSE, BodyModel, read_smpl_arrays, DEFAULT_BODY_MODEL
+from model.views import visible_mask
 
 TRAIN_SHAPES = 448  # of the 512 phenotype samples; the last 64 are held out
 EVAL_SEED = 12345
@@ -236,7 +237,7 @@ def warp_body(body: SyntheticBody, rng: np.random.Generator, proportions: float 
 class ScanOptions:
     num_points: int = 6000
     noise: float = 0.003  # metres, Gaussian
-    partial: bool = False  # single-view: keep the points facing a random camera
+    partial: bool = False  # single-view: keep the points a random camera sees (facing it, not hidden)
     clutter: float = 0.0  # fraction of extra clutter points (floor patch and blobs)
     cloth: float = 0.0  # metres, amplitude of smooth outward offsets
     holes: int = 0  # spherical holes (radius 3-10 cm) cut out of the surface, as real scanners leave
@@ -274,7 +275,10 @@ def make_scan(body: SyntheticBody, opts: ScanOptions, rng: np.random.Generator) 
         view = rng.standard_normal(3)
         view[1] *= 0.3
         view /= np.linalg.norm(view)
+        # what a depth camera along ``view`` returns: the surface facing it, less what the body hides of it
+        # (an arm in front of the chest, the far leg behind the near one), as real single views have it
         keep = normals @ view > 0.1
+        keep[keep] = visible_mask(pts[keep].astype(np.float64), view)
         pts, nearest = pts[keep], nearest[keep]
         sel = rng.permutation(len(pts))[:opts.num_points]
         pts, nearest = pts[sel], nearest[sel]

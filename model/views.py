@@ -1,0 +1,97 @@
+"""Single-view scans: is this scan the whole person, or one side of them seen from one place?
+
+A depth camera, a phone or one scanner head sees a person from one side only. Fitting such a scan as if it
+were whole pulls the body's hidden back onto its visible front; the scan-to-model Chamfer direction alone
+(``kind: "partial"``) leaves hidden parts free. Users seldom say which they send, so ``kind: "auto"``
+decides here, from the points alone (no normals, no faces: point clouds are the common single-view case).
+
+The cue is visibility: ``visible_share`` counts the points within ``depth`` of the front-most point of
+their ``cell`` on the image plane seen from a direction. A single view is a sheet: from its camera and from
+straight behind it nearly every point is the front-most of its cell, while a whole person shows at most
+the half facing each way (front plus back make about one). ``single_view`` searches view axes for the
+largest mean of the two shares. On the 22 real validation shapes (metres, <= 10,000 points) whole scans
+reach 0.38-0.61 at their best axis, one-side views (a depth image's points) 0.83-0.91.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: A scan whose best view axis sees more than this share of its points (mean of both ways) is one view.
+SINGLE_VIEW_SHARE = 0.72
+
+
+@dataclass(frozen=True)
+class View:
+    """The axis a scan is best seen along and the share of its points visible along it (mean of the two
+    ways)."""
+
+    direction: np.ndarray  # (3,) unit vector, towards the camera (the way that sees more of the points)
+    share: float
+
+    @property
+    def single(self) -> bool:
+        return self.share > SINGLE_VIEW_SHARE
+
+
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    azimuth = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.cos(polar), np.sin(azimuth) * np.sin(polar)], 1)
+
+
+def visible_mask(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03) -> np.ndarray:
+    """(N,) True for the ``points`` (N, 3), metres, seen from far along ``direction`` (3,): those within
+    ``depth`` of the front-most point of their ``cell`` x ``cell`` square of the image plane (a depth
+    camera's z-buffer, at the resolution the points allow)."""
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(d, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(d, u)
+    ij = np.floor(np.stack([points @ u, points @ v], 1) / cell).astype(np.int64)
+    ij -= ij.min(0)
+    _, pixel = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
+    toward = points @ d
+    front = np.full(int(pixel.max()) + 1, -np.inf)
+    np.maximum.at(front, pixel, toward)
+    return toward >= front[pixel] - depth
+
+
+def visible_share(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03) -> float:
+    """Share of ``points`` (N, 3) that ``visible_mask`` keeps."""
+    return float(visible_mask(points, direction, cell, depth).mean())
+
+
+def axis_share(points: np.ndarray, direction: np.ndarray) -> float:
+    """Mean share of ``points`` (N, 3) visible from far along ``direction`` and from the opposite way."""
+    return 0.5 * (visible_share(points, direction) + visible_share(points, -direction))
+
+
+def single_view(points: np.ndarray, max_points: int = 10_000, coarse: int = 128,
+                rounds: tuple[tuple[float, int], ...] = ((0.25, 16), (0.1, 16)), seed: int = 0) -> View:
+    """The view axis that sees most of ``points`` (N, 3), metres, both ways: the best of the ``coarse``
+    lattice directions of one hemisphere (an axis and its opposite are the same axis), then ``rounds`` of
+    (spread, count) random perturbations around the best so far (a camera rarely sits on the lattice)."""
+    pts = np.asarray(points, np.float64)
+    pts = pts[:: max(1, -(-len(pts) // max_points))]
+    lattice = sphere_directions(2 * coarse)
+    best_share, best = -1.0, np.array([0.0, 0.0, 1.0])
+    for d in lattice[lattice[:, 1] >= 0]:
+        share = axis_share(pts, d)
+        if share > best_share:
+            best_share, best = share, d
+    rng = np.random.default_rng(seed)
+    for spread, count in rounds:
+        for d in best + spread * rng.normal(size=(count, 3)):
+            d = d / np.linalg.norm(d)
+            share = axis_share(pts, d)
+            if share > best_share:
+                best_share, best = share, d
+    toward = best if visible_share(pts, best) >= visible_share(pts, -best) else -best
+    return View(direction=toward, share=best_share)
