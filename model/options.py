@@ -20,12 +20,12 @@ from model.errors import ScanError
 REFINEMENTS = ("none", "chamfer", "detail")
 UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 UNITS = ("m", "cm", "mm")
-KINDS = ("full", "partial", "cluttered")
+KINDS = ("auto", "full", "partial", "cluttered")
 DEVICES = ("auto", "cpu", "cuda")
 NFICP_STEPS_MAX = 200
 
 #: What an unset option means: the engine runs with these, and ``result.json`` records them.
-DEFAULTS: dict[str, Any] = {"refinement": "chamfer", "up": "+y", "units": "m", "kind": "full",
+DEFAULTS: dict[str, Any] = {"refinement": "chamfer", "up": "+y", "units": "m", "kind": "auto",
                             "device": "auto", "nficp_steps": 20}
 #: Options the engine takes; ``device`` is not one of them: it says where a job runs (a worker's queue).
 ENGINE_OPTIONS = ("refinement", "up", "units", "kind", "nficp_steps")
@@ -57,8 +57,9 @@ class JobOptions(BaseModel):
     up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = Field(
         None, description="Scan up axis (default +y; case-insensitive, a bare axis such as 'z' means '+z').")
     units: Literal["m", "cm", "mm"] | None = Field(None, description="Units of the scan's coordinates (default m).")
-    kind: Literal["full", "partial", "cluttered"] | None = Field(
-        None, description="full scan, single-view partial scan, or scan with clutter/outliers (default full).")
+    kind: Literal["auto", "full", "partial", "cluttered"] | None = Field(
+        None, description="full scan, single-view partial scan, or scan with clutter/outliers; auto: full, or "
+        "partial when the scan is seen from one side only (model.views; default auto).")
     device: Literal["auto", "cpu", "cuda"] | None = Field(
         None, description="Where the job runs: auto/cpu on the default queue's workers, cuda on the GPU "
         "queue's (refused with 422 device_unavailable when no GPU queue is configured).")

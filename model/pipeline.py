@@ -11,7 +11,7 @@ parameters are physical; outputs are written in the input's own frame and units.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Callable
 
@@ -35,12 +35,15 @@ from model.scan_io import Normalization, Scan, normalize
 from model.synthetic import yaw_matrix
 from model.limb_search import search_limbs
 from model.template import vertex_segments
+from model.views import single_view
 from model.runtime import apply_thread_cap, resolve_device
 
 Progress = Callable[[str, float], None]
 TEMPLATE_POINTS = ("vote", "descent")
 HAND_JOINTS = (20, 21, 22, 23)  # SMPL wrists and hands
-KINDS = {"full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
+# The Chamfer direction of each scan kind. register_scan resolves "auto" first (stage_scan_kind); a stage
+# run on its own with "auto" treats the scan as full.
+KINDS = {"auto": "both", "full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
 # Turns applied to the normalised scan (Y up) before the yaw, for bodies that are not upright: each maps the
 # named axis of the scan onto +Y, so a person lying, leaping or diving with the head along that axis reaches
 # the network head up. "upright" is the identity.
@@ -115,7 +118,7 @@ class RegistrationOptions:
     refinement: str = DEFAULTS["refinement"]  # none | chamfer | detail
     up: str = DEFAULTS["up"]
     units: str = DEFAULTS["units"]
-    kind: str = DEFAULTS["kind"]  # full | partial | cluttered: picks the Chamfer direction
+    kind: str = DEFAULTS["kind"]  # auto | full | partial | cluttered: picks the Chamfer direction
     nficp_steps: int = DEFAULTS["nficp_steps"]
     nficp_lr: float = 1e-4
     template_points: str = "vote"  # vote | descent: how the 690 points come out of the field
@@ -206,6 +209,21 @@ def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarra
     if not body.all():
         _, norm = normalize(scan.points[body], opts.up, opts.units)
     return body, norm
+
+
+def stage_scan_kind(work_metric: np.ndarray, opts: RegistrationOptions, metrics: dict | None = None) -> str:
+    """The kind of scan the fit treats the working points (M, 3), metres, as: ``opts.kind`` when the
+    caller set one, else (``"auto"``) ``"partial"`` for a scan seen from one side (``model.views``) and
+    ``"full"`` otherwise. ``metrics`` (when given) gets the kind and the share of points one view sees."""
+    kind = opts.kind
+    if kind == "auto":
+        view = single_view(work_metric)
+        kind = "partial" if view.single else "full"
+        if metrics is not None:
+            metrics["single_view_share"] = round(view.share, 4)
+    if metrics is not None:
+        metrics["scan_kind"] = kind
+    return kind
 
 
 def body_faces(scan: Scan, body_mask: np.ndarray) -> np.ndarray | None:
@@ -554,6 +572,8 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     pts_norm = timed("resample", 0.08, lambda: stage_working_points(
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
+    work_metric = norm.normalized_to_metres(pts_norm)
+    opts = replace(opts, kind=timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics)))
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
     estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts)
@@ -561,7 +581,6 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     metrics["nficp_loss_before"] = estimates[0].losses[0]
     metrics["nficp_loss_after"] = estimates[0].losses[-1]
     scan_metric = norm.to_metres_frame(scan.points)
-    work_metric = norm.normalized_to_metres(pts_norm)
     progress("fit", 0.40)
     outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings)
     tried = [est.yaw for est in estimates]

@@ -122,7 +122,8 @@ def main() -> int:
         s2t = reg.correspondences.scan_to_template
         near = cKDTree(reg.vertices).query(pts[: len(idx)])[0]
         row = {"shape": k, "seconds": round(dt, 1), "stage_seconds": reg.timings_s, "yaw": reg.metrics.get("yaw"),
-               "tilt": reg.metrics.get("tilt"), "retries": reg.metrics.get("retries"),
+               "tilt": reg.metrics.get("tilt"), "scan_kind": reg.metrics.get("scan_kind"),
+               "retries": reg.metrics.get("retries"),
                "scan_within_2cm_pct": round(float((near <= 0.02).mean() * 100), 1),
                "body_points_labelled_clutter_pct": round(float((s2t[: len(idx)] < 0).mean() * 100), 1)}
         if len(pts) > len(idx):

@@ -61,3 +61,18 @@ def test_the_generator_s_partial_scans_are_single_views_and_hide_what_the_body_o
         assert view.single, view.share
         # seen from its own camera, every point is (nearly) the front-most of its pixel
         assert visible_share(scan.points.astype(np.float64), view.direction) > 0.9
+
+
+def test_the_pipeline_takes_a_single_view_as_partial_unless_told_otherwise(body_model, rng):
+    from model.pipeline import KINDS, RegistrationOptions, stage_scan_kind
+
+    body = make_bodies(body_model, 1, rng, split="eval")[0]
+    pts = _surface(body, rng)
+    view = _depth_image(pts, np.array([0.6, 0.0, 0.8]))
+    metrics = {}
+    assert stage_scan_kind(view, RegistrationOptions(), metrics) == "partial"
+    assert metrics["scan_kind"] == "partial" and metrics["single_view_share"] > SINGLE_VIEW_SHARE
+    assert KINDS["partial"] == "scan_to_model"  # the hidden side is left free
+    assert stage_scan_kind(pts, RegistrationOptions()) == "full"
+    assert stage_scan_kind(view, RegistrationOptions(kind="full")) == "full"  # what the caller says wins
+    assert stage_scan_kind(pts, RegistrationOptions(kind="cluttered")) == "cluttered"
