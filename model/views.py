@@ -9,8 +9,9 @@ The cue is visibility: ``visible_share`` counts the points within ``depth`` of t
 their ``cell`` on the image plane seen from a direction. A single view is a sheet: from its camera and from
 straight behind it nearly every point is the front-most of its cell, while a whole person shows at most
 the half facing each way (front plus back make about one). ``single_view`` searches view axes for the
-largest mean of the two shares. On the 22 real validation shapes (metres, <= 10,000 points) whole scans
-reach 0.38-0.61 at their best axis, one-side views (a depth image's points) 0.83-0.91.
+largest mean of the two shares. On the 22 real validation shapes (their vertices, metres, <= 10,000 points)
+whole scans reach 0.47-0.62 at their best axis (0.51-0.64 with a floor and a box beside them), one-side
+views (a depth image's points) 0.85-0.93.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def axis_share(points: np.ndarray, direction: np.ndarray) -> float:
     return 0.5 * (visible_share(points, direction) + visible_share(points, -direction))
 
 
-def single_view(points: np.ndarray, max_points: int = 10_000, coarse: int = 128,
+def single_view(points: np.ndarray, max_points: int = 10_000, coarse: int = 48,
                 rounds: tuple[tuple[float, int], ...] = ((0.25, 16), (0.1, 16)), seed: int = 0) -> View:
     """The view axis that sees most of ``points`` (N, 3), metres, both ways: the best of the ``coarse``
     lattice directions of one hemisphere (an axis and its opposite are the same axis), then ``rounds`` of
