@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from model.body_model import BodyModel
 from model.fitting import BodyParams, Skinner, _surface_indices
 from model.synthetic import _ELBOW_AXIS, STRAIGHT_ELBOW
+from model.views import sphere_directions
 
 
 @dataclass(frozen=True)
@@ -49,15 +50,6 @@ LIMBS = (
     Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18]), ARM_BENDS),
 )
 TWISTS = (0.0, np.pi / 2, np.pi, -np.pi / 2)  # about the bone, for the candidates aimed at the scan
-
-
-def sphere_directions(n: int) -> np.ndarray:
-    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
-    i = np.arange(n) + 0.5
-    y = 1.0 - 2.0 * i / n
-    r = np.sqrt(1.0 - y ** 2)
-    phi = np.pi * (1.0 + 5 ** 0.5) * i
-    return np.column_stack([r * np.cos(phi), y, r * np.sin(phi)])
 
 
 def _aim(d0: np.ndarray, d: np.ndarray) -> np.ndarray:
