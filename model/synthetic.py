@@ -120,6 +120,23 @@ TRAIN_EXTRA_POSES = {
     "hand_beside_head": _pose(j16=[-0.5, 0, 1.3], j18=_elbow(18, 1.8), j1=[-0.3, 0, 0.1], j4=[0.4, 0, 0]),
     "hands_on_head": _pose(j16=[-0.2, 0, 1.6], j17=[-0.2, 0, -1.6], j13=[0, 0, 0.3], j14=[0, 0, -0.3],
                            j18=_elbow(18, 2.0), j19=_elbow(19, 2.0)),
+    # Session 18: on realval the field votes no template point onto a shin lying on the floor behind a kneeling
+    # person, nor onto folded legs; KEY_POSES had one kneeling pose (its shin rising off the floor) and no hands
+    # held before the chest. These are ground-level poses capture rigs see (issue 7's list), within the joint
+    # bounds. Kneeling: the thigh upright and the knee bent 1.6 rad lay the shin flat behind, the ankle extended
+    # lays the foot flat too. The shoulders' twist about the upper arm (a rotation vector along its rest
+    # direction, (1, -1, 0) on the left) brings the forearms together in front of the chest.
+    "kneeling_both": _pose(j1=[0.0, 0, 0.1], j2=[0.0, 0, -0.1], j4=[1.6, 0, 0], j5=[1.6, 0, 0], j7=[0.6, 0, 0],
+                           j8=[0.6, 0, 0]),
+    "kneeling_low": _pose(j1=[-0.9, 0, 0.1], j2=[-0.9, 0, -0.1], j4=[2.2, 0, 0], j5=[2.2, 0, 0], j7=[0.6, 0, 0],
+                          j8=[0.6, 0, 0], j3=[0.2, 0, 0]),
+    "kneeling_reach": _pose(j1=[0.0, 0, 0.1], j4=[1.6, 0, 0], j7=[0.6, 0, 0], j2=[-1.5, 0, -0.1], j5=[1.6, 0, 0],
+                            j16=[-1.3, 0, 0.3], j17=[0, 0, -1.2]),
+    "hugging_knees": _pose(j1=[-1.7, 0, 0.15], j2=[-1.7, 0, -0.15], j4=[2.2, 0, 0], j5=[2.2, 0, 0], j3=[0.4, 0, 0],
+                           j6=[0.2, 0, 0], j16=[-1.0, 0, 0.2], j17=[-1.0, 0, -0.2]),
+    "legs_crossed": _pose(j1=[-1.4, 0.5, 0.9], j2=[-1.4, -0.5, -0.9], j4=[2.2, 0, 0], j5=[2.2, 0, 0]),
+    "hands_at_chest": _pose(j16=[0.28, -0.78, -0.6], j17=[0.28, 0.78, 0.6], j18=_elbow(18, 1.8),
+                            j19=_elbow(19, 1.8)),
 }
 
 # Left/right joint pairs (SMPL indices 1..23) for mirroring a pose across the body's sagittal plane.

@@ -74,6 +74,28 @@ def test_training_key_poses_raise_an_arm_straight_up_and_a_hand_beside_the_head(
     assert elevation.max() > 80 and to_head.min() < 0.2
 
 
+def test_training_key_poses_kneel_with_shins_on_the_floor_and_hold_the_hands_before_the_chest(body_model):
+    # realval (session 18): no template point reached a shin lying on the floor behind a kneeling person; the
+    # extras must kneel that way (knees and feet both near the floor, the feet behind the knees) and bring the
+    # hands together in front of the chest (wrists near the midline, well in front of the torso)
+    from model.synthetic import TRAIN_EXTRA_POSES
+
+    import torch
+
+    names = ["kneeling_both", "hands_at_chest"]
+    poses = torch.as_tensor(np.stack([TRAIN_EXTRA_POSES[k] for k in names]), dtype=torch.float32)
+    with torch.no_grad():
+        out = body_model(torch.zeros(2, 10), poses, torch.zeros(2, 3))
+    j, v = out.joints.numpy(), out.vertices.numpy()
+    floor = v[0, :, 1].min()
+    knees, ankles = j[0, [4, 5]], j[0, [7, 8]]
+    assert (knees[:, 1] - floor < 0.12).all() and (ankles[:, 1] - floor < 0.15).all()
+    assert (ankles[:, 2] < knees[:, 2] - 0.25).all()  # behind: the body faces +Z
+    wrists = j[1, [20, 21]]
+    assert (wrists[:, 2] > j[1, 9, 2] + 0.1).all()  # in front of the chest (spine3)
+    assert (np.abs(wrists[:, 0]) < 0.08).all() and (wrists[:, 1] > j[1, 0, 1] + 0.2).all()  # near x = 0, up
+
+
 def test_scans_know_their_truth(body_model, rng):
     body = make_bodies(body_model, 1, rng)[0]
     clean = make_scan(body, ScanOptions(num_points=3000, noise=0.0), rng)
