@@ -19,7 +19,8 @@ from scipy.spatial import cKDTree
 from model import metrics
 from model.correspond import scan_body_correspondences, scan_to_scan
 from model.pipeline import (Engine, RegistrationOptions, body_vertices, load_engine, stage_estimate,
-                            stage_fit_and_refine, stage_isolate_body, stage_orient, stage_working_points)
+                            stage_fit_and_refine, stage_isolate_body, stage_orient, stage_scan_kind,
+                            stage_working_points)
 from model.scan_io import Scan
 from model.synthetic import EVAL_SEED, ScanOptions, make_bodies, make_scan
 
@@ -56,7 +57,8 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
         rows["backbone"].append(metrics.vertex_error(norm.normalized_to_metres(pristine.points), gt_template))
         estimate = stage_estimate(engine, pts, yaw, opts)
         rows["nficp"].append(metrics.vertex_error(norm.normalized_to_metres(estimate.points), gt_template))
-        outcome = stage_fit_and_refine(engine, [estimate], norm, norm.normalized_to_metres(pts), opts, {})
+        _, view_axis = stage_scan_kind(norm.normalized_to_metres(pts), opts)
+        outcome = stage_fit_and_refine(engine, [estimate], norm, norm.normalized_to_metres(pts), opts, {}, view_axis)
         rows["fit"].append(metrics.vertex_error(body_vertices(engine, outcome.fitted), body.vertices))
         verts = body_vertices(engine, outcome.params)
         rows["refine"].append(metrics.vertex_error(verts, body.vertices))

@@ -35,7 +35,7 @@ from model.scan_io import Normalization, Scan, normalize
 from model.synthetic import yaw_matrix
 from model.limb_search import search_limbs
 from model.template import vertex_segments
-from model.views import single_view
+from model.views import silhouette_overshoot, single_view
 from model.runtime import apply_thread_cap, resolve_device
 
 Progress = Callable[[str, float], None]
@@ -211,19 +211,22 @@ def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarra
     return body, norm
 
 
-def stage_scan_kind(work_metric: np.ndarray, opts: RegistrationOptions, metrics: dict | None = None) -> str:
-    """The kind of scan the fit treats the working points (M, 3), metres, as: ``opts.kind`` when the
-    caller set one, else (``"auto"``) ``"partial"`` for a scan seen from one side (``model.views``) and
-    ``"full"`` otherwise. ``metrics`` (when given) gets the kind and the share of points one view sees."""
-    kind = opts.kind
-    if kind == "auto":
+def stage_scan_kind(work_metric: np.ndarray, opts: RegistrationOptions,
+                    metrics: dict | None = None) -> tuple[str, np.ndarray | None]:
+    """The kind of scan the fit treats the working points (M, 3), metres, as, and for a partial scan the
+    axis (3,) it was seen along (``model.views``; None for other kinds). The kind is ``opts.kind`` when the
+    caller set one, else (``"auto"``) ``"partial"`` for a scan seen from one side and ``"full"`` otherwise.
+    ``metrics`` (when given) gets the kind and the share of points one view sees."""
+    kind, view = opts.kind, None
+    if kind in ("auto", "partial"):
         view = single_view(work_metric)
-        kind = "partial" if view.single else "full"
+        if kind == "auto":
+            kind = "partial" if view.single else "full"
         if metrics is not None:
             metrics["single_view_share"] = round(view.share, 4)
     if metrics is not None:
         metrics["scan_kind"] = kind
-    return kind
+    return kind, (view.direction if kind == "partial" else None)
 
 
 def body_faces(scan: Scan, body_mask: np.ndarray) -> np.ndarray | None:
@@ -461,12 +464,13 @@ def starts_to_refine(tried: list[tuple], limb_margin: float = LIMB_MARGIN) -> li
 
 def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
                          work_metric: np.ndarray, opts: RegistrationOptions,
-                         timings: dict[str, float]) -> FitOutcome:
+                         timings: dict[str, float], view_axis: np.ndarray | None = None) -> FitOutcome:
     """Fit each template estimate; from the fit, (``opts.arm_restarts``) from the fit with its arms at rest,
     and (``opts.limb_search``) from the fit with its limbs turned by ``search_limbs``, run the coarse
     Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``); in each family of starts
     the one whose body then lies best on the scan (label-free surface distance) gets the full refinement,
-    and the final surface distance picks among them. The best estimate wins the same way.
+    and the final surface distance picks among them. The best estimate wins the same way; for a single view
+    seen along ``view_axis`` (3,), its score also counts the body's overshoot of the view's silhouette.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
     elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
@@ -516,17 +520,29 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         by_start = {t[1]: round(t[0], 5) for t in tried}
         chosen = starts_to_refine(tried)
         refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
+        mine = None  # (score, coverage, start name, params, displacements, refine info) of this estimate's best
         for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
             score, coverage = surface_fit(verts, work_metric, opts.kind)
             scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "start": start_name,
                            "surface_distance_m": round(score, 5), "by_start": by_start, "limb_search": search_record})
-            if best is None or score < best[0]:
-                best = (score, FitOutcome(fitted, params, displacements, template_metric,
-                                          {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
-                                           "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
-                                          score, coverage))
+            if mine is None or score < mine[0]:
+                mine = (score, coverage, start_name, params, displacements, ref_info)
+        score, coverage, start_name, params, displacements, ref_info = mine
+        if view_axis is not None:
+            # One orientation against another, for a single view: scan-to-model lets a body turned the wrong way
+            # cover the side the camera saw as well as the right one, but not stay inside its silhouette. Only
+            # here: among one orientation's starts it chose worse on synthetic views (2 of 6, by ~1 cm).
+            verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
+            overshoot = silhouette_overshoot(verts[::4], work_metric, view_axis)
+            score += overshoot
+            ref_info["silhouette_overshoot_m"] = round(overshoot, 5)
+        if best is None or score < best[0]:
+            best = (score, FitOutcome(fitted, params, displacements, template_metric,
+                                      {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
+                                       "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
+                                      score, coverage))
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
     best[1].info["hypotheses"] = scores
     return best[1]
@@ -573,7 +589,8 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
     work_metric = norm.normalized_to_metres(pts_norm)
-    opts = replace(opts, kind=timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics)))
+    kind, view_axis = timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics))
+    opts = replace(opts, kind=kind)
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
     estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts)
@@ -582,14 +599,14 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     metrics["nficp_loss_after"] = estimates[0].losses[-1]
     scan_metric = norm.to_metres_frame(scan.points)
     progress("fit", 0.40)
-    outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings)
+    outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings, view_axis)
     tried = [est.yaw for est in estimates]
     retries = []
 
     def better_of(outcome: FitOutcome, yaw: float, tilt: str = "upright") -> FitOutcome:
         """Estimate, fit and refine at one more orientation; the better surface wins."""
         retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts, tilt)], norm,
-                                     work_metric, opts, timings)
+                                     work_metric, opts, timings, view_axis)
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
                         "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
         return retry if retry.surface_distance < outcome.surface_distance else outcome

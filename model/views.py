@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 #: A scan whose best view axis sees more than this share of its points (mean of both ways) is one view.
 SINGLE_VIEW_SHARE = 0.72
@@ -45,23 +46,41 @@ def sphere_directions(n: int) -> np.ndarray:
     return np.stack([np.cos(azimuth) * np.sin(polar), np.cos(polar), np.sin(azimuth) * np.sin(polar)], 1)
 
 
+def image_plane(direction: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal axes (u, v) of the image plane of a camera looking along ``direction`` (3,)."""
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(d, helper)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(d, u)])
+
+
 def visible_mask(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03) -> np.ndarray:
     """(N,) True for the ``points`` (N, 3), metres, seen from far along ``direction`` (3,): those within
     ``depth`` of the front-most point of their ``cell`` x ``cell`` square of the image plane (a depth
     camera's z-buffer, at the resolution the points allow)."""
     d = np.asarray(direction, np.float64)
     d = d / np.linalg.norm(d)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(d, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(d, u)
-    ij = np.floor(np.stack([points @ u, points @ v], 1) / cell).astype(np.int64)
+    ij = np.floor(points @ image_plane(d).T / cell).astype(np.int64)
     ij -= ij.min(0)
     _, pixel = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
     toward = points @ d
     front = np.full(int(pixel.max()) + 1, -np.inf)
     np.maximum.at(front, pixel, toward)
     return toward >= front[pixel] - depth
+
+
+def silhouette_overshoot(body: np.ndarray, points: np.ndarray, direction: np.ndarray) -> float:
+    """Mean distance (metres) on the image plane of a camera along ``direction`` (3,) from each ``body``
+    point (B, 3) to the nearest scan point (N, 3): how far a body fitted to one view reaches out of the
+    silhouette that view saw (about 0 for a body inside it, either way along the axis).
+
+    Scan-to-model distance alone cannot tell a body lying on the seen points from one that also sticks out
+    where the camera saw nothing (realval: an upright body covers a cartwheel's visible side); the camera
+    would have seen such parts, so they are evidence against the body whichever side it faced."""
+    plane = image_plane(direction).T
+    return float(cKDTree(np.asarray(points, np.float64) @ plane).query(np.asarray(body, np.float64) @ plane)[0].mean())
 
 
 def visible_share(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03) -> float:

@@ -4,7 +4,7 @@ import numpy as np
 import trimesh
 
 from model.synthetic import ScanOptions, make_bodies, make_scan
-from model.views import SINGLE_VIEW_SHARE, single_view, visible_share
+from model.views import SINGLE_VIEW_SHARE, silhouette_overshoot, single_view, visible_share
 
 
 def _surface(body, rng, n=40000):
@@ -70,9 +70,29 @@ def test_the_pipeline_takes_a_single_view_as_partial_unless_told_otherwise(body_
     pts = _surface(body, rng)
     view = _depth_image(pts, np.array([0.6, 0.0, 0.8]))
     metrics = {}
-    assert stage_scan_kind(view, RegistrationOptions(), metrics) == "partial"
+    kind, axis = stage_scan_kind(view, RegistrationOptions(), metrics)
+    assert kind == "partial" and abs(float(axis @ [0.6, 0.0, 0.8])) > np.cos(np.radians(30))
     assert metrics["scan_kind"] == "partial" and metrics["single_view_share"] > SINGLE_VIEW_SHARE
     assert KINDS["partial"] == "scan_to_model"  # the hidden side is left free
-    assert stage_scan_kind(pts, RegistrationOptions()) == "full"
-    assert stage_scan_kind(view, RegistrationOptions(kind="full")) == "full"  # what the caller says wins
-    assert stage_scan_kind(pts, RegistrationOptions(kind="cluttered")) == "cluttered"
+    assert stage_scan_kind(pts, RegistrationOptions()) == ("full", None)
+    assert stage_scan_kind(view, RegistrationOptions(kind="full")) == ("full", None)  # what the caller says wins
+    assert stage_scan_kind(pts, RegistrationOptions(kind="cluttered")) == ("cluttered", None)
+    assert stage_scan_kind(view, RegistrationOptions(kind="partial"))[1] is not None
+
+
+def test_a_body_that_sticks_out_of_a_single_view_s_silhouette_is_told_from_one_inside_it(body_model, rng):
+    # a body posed as seen stays inside the view's silhouette; one with its arms out to the side reaches where
+    # the camera saw nothing; either way along the view axis
+    import torch
+
+    from model.synthetic import KEY_POSES
+
+    poses = torch.as_tensor(np.stack([KEY_POSES["arms_down"], KEY_POSES["t_pose"]]), dtype=torch.float32)
+    with torch.no_grad():
+        seen, other = body_model(torch.zeros(2, 10), poses, torch.zeros(2, 3)).vertices.numpy().astype(np.float64)
+    camera = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    view = _depth_image(_surface(type("B", (), {"vertices": seen, "faces": body_model.faces})(), rng, 20000),
+                        camera)
+    for axis in (camera, -camera):
+        inside, outside = silhouette_overshoot(seen, view, axis), silhouette_overshoot(other, view, axis)
+        assert inside < 0.008 and outside > 0.03, (inside, outside)
