@@ -1,5 +1,7 @@
 """Single-view scans told from whole ones by visibility alone (model.views), on synthetic bodies."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import trimesh
 
@@ -91,8 +93,7 @@ def test_a_body_that_sticks_out_of_a_single_view_s_silhouette_is_told_from_one_i
     with torch.no_grad():
         seen, other = body_model(torch.zeros(2, 10), poses, torch.zeros(2, 3)).vertices.numpy().astype(np.float64)
     camera = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
-    view = _depth_image(_surface(type("B", (), {"vertices": seen, "faces": body_model.faces})(), rng, 20000),
-                        camera)
+    view = _depth_image(_surface(SimpleNamespace(vertices=seen, faces=body_model.faces), rng, 20000), camera)
     for axis in (camera, -camera):
         inside, outside = silhouette_overshoot(seen, view, axis), silhouette_overshoot(other, view, axis)
         assert inside < 0.008 and outside > 0.03, (inside, outside)
