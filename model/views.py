@@ -77,8 +77,9 @@ def silhouette_overshoot(body: np.ndarray, points: np.ndarray, direction: np.nda
     silhouette that view saw (about 0 for a body inside it, either way along the axis).
 
     Scan-to-model distance alone cannot tell a body lying on the seen points from one that also sticks out
-    where the camera saw nothing (realval: an upright body covers a cartwheel's visible side); the camera
-    would have seen such parts, so they are evidence against the body whichever side it faced."""
+    where the camera saw nothing (realval shape 39, sitting on the floor seen from one side: a body lying on
+    its side covered the seen points better than the sitting one); the camera would have seen such parts, so
+    they are evidence against the body whichever side it faced."""
     plane = image_plane(direction).T
     return float(cKDTree(np.asarray(points, np.float64) @ plane).query(np.asarray(body, np.float64) @ plane)[0].mean())
 
