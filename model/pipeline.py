@@ -520,7 +520,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         by_start = {t[1]: round(t[0], 5) for t in tried}
         chosen = starts_to_refine(tried)
         refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
-        mine = None  # (score, coverage, start name, params, displacements, refine info) of this estimate's best
+        mine = None  # (score, coverage, start name, params, displacements, refine info, vertices): this estimate's best
         for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
@@ -528,13 +528,12 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
             scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "start": start_name,
                            "surface_distance_m": round(score, 5), "by_start": by_start, "limb_search": search_record})
             if mine is None or score < mine[0]:
-                mine = (score, coverage, start_name, params, displacements, ref_info)
-        score, coverage, start_name, params, displacements, ref_info = mine
+                mine = (score, coverage, start_name, params, displacements, ref_info, verts)
+        score, coverage, start_name, params, displacements, ref_info, verts = mine
         if view_axis is not None:
             # One orientation against another, for a single view: scan-to-model lets a body turned the wrong way
             # cover the side the camera saw as well as the right one, but not stay inside its silhouette. Only
             # here: among one orientation's starts it chose worse on synthetic views (2 of 6, by ~1 cm).
-            verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
             overshoot = silhouette_overshoot(verts[::4], work_metric, view_axis)
             score += overshoot
             ref_info["silhouette_overshoot_m"] = round(overshoot, 5)
