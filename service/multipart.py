@@ -4,22 +4,28 @@ Every submit streams its whole scan through here, so the part bodies are never l
 in Python: each chunk the server hands over is searched for the delimiter with ``bytes.find`` (C), and
 the bytes between delimiters go to the handler as memoryview slices of that chunk (no copy). Only the
 small things are buffered: a part's header block (bounded: :data:`MAX_HEADER_LINES` lines of at most
-:data:`MAX_HEADER_LINE` bytes) and the few bytes at the end of a chunk that may begin a delimiter
-completed by the next chunk (at most the delimiter's length + 1).
+:data:`MAX_HEADER_LINE` bytes), the few bytes at the end of a chunk that may begin a delimiter
+completed by the next chunk (at most the delimiter's length + 1), and a part's first bytes while they
+may still be a delimiter sharing the CRLF that ended its headers (at most the boundary's length + 3).
 
-What it accepts is what python-multipart's ``MultipartParser`` (the parser the API used before) accepts,
-and it refuses what that parser refused at the same byte (``tests/test_multipart.py`` feeds both the same
-bodies in the same chunks): leading CR/LF before the first delimiter; the first delimiter line exactly
-``--boundary`` CRLF (``--boundary--`` is an empty form); header lines ``name: value`` with a token name
-(leading spaces of the value skipped), at most :data:`MAX_HEADER_LINES` of at most :data:`MAX_HEADER_LINE`
-bytes; after a later delimiter CRLF (next part), ``--`` (the end: the epilogue is ignored) or transport
-padding (spaces/tabs, then CRLF); a delimiter followed by anything else is part data. Anything malformed
-raises :class:`MultipartError`, which the API answers 400.
+What it accepts is what python-multipart 0.0.37's ``MultipartParser`` (the parser the API used before)
+accepts, and it refuses what that parser refuses at the same byte (``tests/test_multipart.py`` feeds both
+the same bodies in the same chunks; a later python-multipart must pass that test before the dependency's
+bound moves): leading CR/LF before the first delimiter; the first delimiter line exactly ``--boundary``
+then CRLF or transport padding (spaces/tabs, then CRLF), or ``--boundary--`` (an empty form); header
+lines ``name: value`` with a token name (leading spaces of the value skipped) and no CR or LF but their
+CRLF, at most :data:`MAX_HEADER_LINES` of at most :data:`MAX_HEADER_LINE` bytes; after a later delimiter
+CRLF (next part), ``--`` (the end: the epilogue is ignored) or transport padding; a delimiter followed by
+anything else is part data. The CRLF that ends a part's headers may also begin the next delimiter (a part
+with headers and no body, RFC 2046 5.1.1): part data that starts with ``--boundary`` and then CRLF, ``--``
+or padding is that delimiter, the part empty. Anything malformed raises :class:`MultipartError`, which
+the API answers 400.
 
-Two places are stricter than python-multipart: anything but CR/LF before the first delimiter is refused
-(python-multipart skipped whatever followed a leading CR/LF up to the first ``-`` of the same chunk), and
-a body that ends before its closing delimiter is refused by :meth:`MultipartReader.close` (python-multipart
-ended there silently, so a truncated upload became a job on the part of the file that arrived).
+Two places are stricter than python-multipart: anything but CR/LF before the first delimiter (a preamble)
+is refused at its first byte (python-multipart skips a preamble up to the first delimiter, RFC 2046 5.1.1,
+and refuses in ``finalize`` a body that has none; no client of the upload routes sends one), and a body
+that ends before its closing delimiter is refused by :meth:`MultipartReader.close` (python-multipart ends
+there silently, so a truncated upload would become a job on the part of the file that arrived).
 
 Header parameters (``Content-Disposition``'s name and filename, the request's boundary) are parsed by
 :func:`parse_options_header` (python-multipart's, unchanged: quoted or plain values, no RFC 2231 forms).
@@ -43,7 +49,7 @@ _PADDING = re.compile(rb"[ \t]*")
 _LEADING_NEWLINES = re.compile(rb"[\r\n]*")
 _CR, _LF, _HYPHEN, _SPACE, _TAB = 13, 10, 45, 32, 9
 
-_PREAMBLE, _HEADERS, _DATA, _PADDING_WS, _PADDING_LF, _END = range(6)
+_PREAMBLE, _HEADERS, _PART_START, _DATA, _PADDING_WS, _PADDING_LF, _END = range(7)
 
 
 class MultipartError(ValueError):
@@ -77,11 +83,12 @@ class MultipartReader:
         self._first = self._delim[2:]
         self._h = handler
         self._state = _PREAMBLE
-        self._buf = b""  # the first delimiter line so far (small, bounded)
+        self._buf = b""  # the first delimiter line, or a part's first bytes, so far (small, bounded)
         self._hbuf = bytearray()  # a header block that spans chunks, so far (bounded)
         self._hscan = 0  # where in _hbuf the first unchecked header line starts
         self._hlines = 0  # complete header lines before _hscan
         self._carry = b""  # in part data: a chunk's tail that may start a delimiter
+        self._open = False  # a part has begun and not ended (so a delimiter's padding ends it)
 
     @property
     def done(self) -> bool:
@@ -103,6 +110,8 @@ class MultipartReader:
                 pos = self._data(chunk, pos)
             elif state == _HEADERS:
                 pos = self._headers(chunk, pos)
+            elif state == _PART_START:
+                pos = self._part_start(chunk, pos)
             elif state == _PREAMBLE:
                 pos = self._preamble(chunk, pos)
             elif state == _PADDING_WS:
@@ -130,8 +139,8 @@ class MultipartReader:
 
     # --- states ------------------------------------------------------------------------------------------
     def _preamble(self, chunk: bytes, pos: int) -> int:
-        """Leading CR/LF, then exactly ``--boundary`` and CRLF (or ``--``: an empty form); refused at the
-        first byte that cannot belong there."""
+        """Leading CR/LF, then exactly ``--boundary`` and CRLF, padding (spaces/tabs, then CRLF) or ``--``
+        (an empty form); refused at the first byte that cannot belong there."""
         if not self._buf:
             pos = _LEADING_NEWLINES.match(chunk, pos).end()
             if pos == len(chunk):
@@ -142,6 +151,10 @@ class MultipartReader:
         if not first.startswith(buf[:m]):
             raise MultipartError("the body does not start with its boundary")
         after = buf[m:]
+        if after[:1] in (b" ", b"\t"):  # padding: no part is open, so its CRLF only begins the first
+            self._buf = b""
+            self._state = _PADDING_WS
+            return pos + m + 1 - old
         if after not in (b"", b"\r", b"-", b"\r\n", b"--"):
             raise MultipartError("no CRLF after the first boundary")
         if len(buf) < need:
@@ -180,7 +193,7 @@ class MultipartReader:
 
     def _check_unfinished_headers(self) -> None:
         """Refuse a header block that spans chunks as soon as what arrived of it is wrong: its complete
-        lines, their count, and the line under way (its length, a CR not before LF, its name)."""
+        lines, their count, and the line under way (its length, a CR not before LF, an LF, its name)."""
         buf, scan = self._hbuf, self._hscan
         while True:
             k = buf.find(b"\r\n", scan)
@@ -209,13 +222,47 @@ class MultipartReader:
             raise MultipartError("a part's header line is not 'name: value'")
         if b"\r" in t:
             raise MultipartError("a part's header line has a CR without LF")
+        if b"\n" in t:
+            raise MultipartError("a part's header line has an LF without CR")
         if len(t) > MAX_HEADER_LINE:
             raise MultipartError("a part's header line is too long")
 
     def _begin(self, headers: dict[str, bytes], at: int) -> int:
-        self._state = _DATA
+        self._state = _PART_START
+        self._open = True
         self._h.part_begin(headers)
         return at
+
+    def _part_start(self, chunk: bytes, pos: int) -> int:
+        """A part's first bytes. The CRLF that ended its headers may also begin the next delimiter, so data
+        that starts with ``--boundary`` and then CRLF, ``--`` or padding is that delimiter (the part is
+        empty); anything else is part data, from here. Only a start with ``-`` is looked at further: at
+        most ``len(--boundary) + 2`` bytes, buffered in ``_buf`` while they span chunks."""
+        old = self._buf
+        if not old and chunk[pos] != _HYPHEN:  # the usual case: data
+            self._state = _DATA
+            return pos
+        first, o = self._first, len(old)
+        m = len(first)
+        buf = old + chunk[pos:pos + m + 2 - o]
+        k, follow = len(buf), None
+        if first.startswith(buf[:m]):
+            if k <= m or (k == m + 1 and buf[m] in (_CR, _HYPHEN)):  # not decided yet: the next chunk
+                self._buf = buf
+                return len(chunk)
+            if k == m + 1:  # one byte follows, and it decides: padding or part data
+                follow = _PADDING_WS if buf[m] in (_SPACE, _TAB) else None
+            else:
+                follow = self._after_delimiter(buf[m:])
+        self._buf = b""
+        if follow is not None:
+            return self._enter(follow, pos + m - o)
+        # part data: what was held from earlier chunks (a start of ``--boundary``, perhaps with the CR
+        # after it, which no LF follows: no delimiter begins in it), then this chunk from ``pos``
+        if old:
+            self._h.part_data(memoryview(old))
+        self._state = _DATA
+        return pos
 
     def _data(self, chunk: bytes, pos: int) -> int:
         """Part data from ``pos``: up to the next delimiter (then the state after it), or to the end of the
@@ -284,12 +331,17 @@ class MultipartReader:
         if follow == _PADDING_WS:  # ``at`` is a space or tab
             self._state = _PADDING_WS  # python-multipart ends the part once the padding's CRLF is read
             return at + 1
+        self._open = False
         self._h.part_end()
         self._state = follow  # _HEADERS or _END
         return at + 2
 
     def _next_part(self) -> None:
-        self._h.part_end()
+        """The CRLF after a delimiter's padding: the part that was open ends (none is after the first
+        delimiter), the next one's headers follow."""
+        if self._open:
+            self._open = False
+            self._h.part_end()
         self._state = _HEADERS
 
     def _emit(self, chunk: bytes, a: int, b: int) -> None:
@@ -299,12 +351,14 @@ class MultipartReader:
 
 def _header_line(line: bytes) -> tuple[str, bytes]:
     """One complete header line (its CRLF stripped) as (lower-cased name, value less leading spaces), with
-    python-multipart's refusals: too long, a CR without LF, a name that is not a token or is empty, no
-    colon."""
+    python-multipart's refusals: too long, a CR without LF, an LF without CR, a name that is not a token or
+    is empty, no colon."""
     if len(line) > MAX_HEADER_LINE:
         raise MultipartError("a part's header line is too long")
     if b"\r" in line:
         raise MultipartError("a part's header line has a CR without LF")
+    if b"\n" in line:
+        raise MultipartError("a part's header line has an LF without CR")
     name, colon, value = line.partition(b":")
     if not colon or not name or name.translate(None, _TOKEN):
         raise MultipartError("a part's header line is not 'name: value'")

@@ -1,6 +1,7 @@
 """``service.multipart.MultipartReader`` (the upload routes' multipart parser) against python-multipart's
-``MultipartParser`` (the parser it replaced), fed the same bodies in the same chunks; its refusals; and the
-upload route over it (413 / 400 / 415, and not a byte read past the limit)."""
+``MultipartParser`` (the parser it replaced; the reader follows 0.0.37, the version the dependency is pinned
+to), fed the same bodies in the same chunks; its refusals; and the upload route over it (413 / 400 / 415,
+and not a byte read past the limit)."""
 
 from __future__ import annotations
 
@@ -118,7 +119,12 @@ class _Theirs(_Events):
         self.parser.write(chunk)
 
     def close(self) -> bool:
-        self.parser.finalize()
+        """True when the body was complete; False when it was not (``finalize`` refuses a body that never
+        left the preamble; it lets any other unfinished body through, not in its END state)."""
+        try:
+            self.parser.finalize()
+        except ValueError:
+            return False
         return self.parser.state == MultipartState.END
 
 
@@ -133,13 +139,32 @@ def _run(parser, chunks: list[bytes]):
     return None, parser.close()
 
 
+def _preamble_at(body: bytes) -> int | None:
+    """Where the body's preamble (RFC 2046 5.1.1: anything but CR/LF before the first delimiter) begins, or
+    None: the first byte after the leading CR/LF, when that is not the first delimiter's ``-``."""
+    i = len(body) - len(body.lstrip(b"\r\n"))
+    return i if i < len(body) and body[i] != ord("-") else None
+
+
 def _same(body: bytes, boundary: bytes, chunks: list[bytes]) -> list[tuple[dict, bytes]] | None:
     """Both parsers on the same chunks: the same error at the same chunk, or the same events and the same
-    verdict on whether the body was complete. Returns the parts of a complete body (else None)."""
+    verdict on whether the body was complete. Returns the parts of a complete body (else None).
+
+    The one known deviation, a preamble: the reader refuses it at the chunk holding its first byte, with no
+    event, where python-multipart goes into its PREAMBLE state at that byte (and then skips the preamble up
+    to the first delimiter, or refuses the body in ``finalize`` when there is none)."""
     assert b"".join(chunks) == body
     ours, theirs = _Ours(boundary), _Theirs(boundary)
     got_ours, got_theirs = _run(ours, chunks), _run(theirs, chunks)
     sizes = [len(c) for c in chunks]
+    pre = _preamble_at(body)
+    if pre is not None:
+        holding = next(i for i in range(len(chunks)) if sum(sizes[:i + 1]) > pre)
+        assert got_ours == (holding, None) and ours.events == [], (got_ours, pre, sizes[:40])
+        upto = _Theirs(boundary)
+        upto.feed(body[:pre + 1])
+        assert upto.parser.state == MultipartState.PREAMBLE and upto.events == []
+        return None
     assert got_ours == got_theirs, (got_ours, got_theirs, sizes[:40])
     assert ours.events == theirs.events, sizes[:40]
     err, complete = got_ours
@@ -190,19 +215,26 @@ def _curl_body(boundary: bytes, parts: list[tuple[bytes, bytes]]) -> bytes:
 
 
 def _hand_body(boundary: bytes, parts: list[tuple[list[bytes], bytes]], *, preamble=b"", padding=b"",
-               closing=b"--", epilogue=b"") -> bytes:
-    """A body made by hand: ``padding`` after each delimiter between parts (transport padding), ``closing``
-    after the last one (``--``), then ``epilogue``."""
+               first_padding=b"", closing=b"--", epilogue=b"") -> bytes:
+    """A body made by hand: ``first_padding`` after the first delimiter and ``padding`` after each one
+    between parts (transport padding), ``closing`` after the last one (``--``), then ``epilogue``."""
     out = preamble
     for i, (headers, data) in enumerate(parts):
-        out += (b"--" + boundary if i == 0 else b"\r\n--" + boundary + padding) + b"\r\n"
+        out += (b"--" + boundary + first_padding if i == 0 else b"\r\n--" + boundary + padding) + b"\r\n"
         out += b"".join(h + b"\r\n" for h in headers) + b"\r\n" + data
     if not parts:
         return preamble + b"--" + boundary + closing + epilogue
     return out + b"\r\n--" + boundary + closing + epilogue
 
 
+# part data that begins like the next delimiter but is not one (the CRLF ending the headers and these bytes
+# are no delimiter line), for the BOUNDARYxyz bodies
+_NEAR_STARTS = [b"--BOUNDARYxyzX", b"--BOUNDARYxyz\rX", b"--BOUNDARYxyz-X", b"--BOUNDARYxyq\r\n",
+                b"--BOUNDARYxyz\r\r", b"--BOUNDARYxyz-\r\n--BOUNDARYxy", b"-\r\n--BOUNDARYxyz-",
+                b"--BOUNDARYxyz\r-\r\n--x"]
+
 REFUSED = "refused"  # a body both parsers refuse (at the same chunk)
+PREAMBLE = "preamble"  # a body with a preamble: the reader refuses it, python-multipart skips it (see _same)
 
 
 def _bodies() -> list[tuple[str, bytes, bytes, list | None]]:
@@ -238,12 +270,39 @@ def _bodies() -> list[tuple[str, bytes, bytes, list | None]]:
         ("empty_form_epilogue", _hand_body(hb, [], epilogue=b"\r\nanything"), hb, []),
         ("empty_part_no_headers", _hand_body(hb, [([], b""), ([], d2)]), hb, [b"", d2]),
         ("odd_headers", _hand_body(hb, [([b"Content-Disposition:form-data; name=x", b"X-A:   v ", b"x-a: w",
-                                          b"Empty:", b"Lf: a\nb"], d2)]), hb, [d2]),
+                                          b"Empty:", b"Tab: a\tb"], d2)]), hb, [d2]),
         ("eight_headers_at_the_limit", _hand_body(hb, [([b"H%d: " % i + b"v" * (MAX_HEADER_LINE - 4)
                                                         for i in range(MAX_HEADER_LINES)], d2)]), hb, [d2]),
+        # the third part's "--BOUNDARYxyz\r\n" right after its headers is a delimiter (0.0.37): that part is
+        # empty, and a fourth one, with no headers, is closed by the CRLF of its blank line and "--BOUNDARYxyz--"
         ("data_is_crlf_dashes", _hand_body(hb, [(h1, b"\r\n--"), (h1, b"\r\n--" + hb + b"-"),
                                               (h1, b"--" + hb + b"\r\n")]), hb,
-         [b"\r\n--", b"\r\n--" + hb + b"-", b"--" + hb + b"\r\n"]),
+         [b"\r\n--", b"\r\n--" + hb + b"-", b"", b""]),
+        # a part with headers and no body: the CRLF ending its headers begins the next delimiter (0.0.37)
+        ("empty_part_at_delimiter", b"--" + hb + b"\r\n" + h1[0] + b"\r\n\r\n--" + hb + b"\r\n" + h1[0]
+         + b"\r\n\r\n" + d2 + b"\r\n--" + hb + b"--", hb, [b"", d2]),
+        ("empty_part_at_closing", b"--" + hb + b"\r\n" + h1[0] + b"\r\n\r\n--" + hb + b"--\r\n", hb, [b""]),
+        ("empty_parts_no_headers_at_delimiters", b"--" + hb + b"\r\n\r\n--" + hb + b"\r\n\r\n--" + hb + b"--",
+         hb, [b"", b""]),
+        ("empty_part_at_padded_delimiter", b"--" + hb + b"\r\n" + h1[0] + b"\r\n\r\n--" + hb + b" \t \r\n"
+         + h1[0] + b"\r\n\r\n" + d1 + b"\r\n--" + hb + b"--", hb, [b"", d1]),
+        ("data_starts_like_a_delimiter", _hand_body(hb, [(h1, p) for p in _NEAR_STARTS]), hb,
+         list(_NEAR_STARTS)),
+        ("data_starts_with_a_partial_delimiter", _hand_body(hb, [(h1, b"--" + hb[:4]), (h1, b"-"), (h1, b"--"),
+                                                                 (h1, b"--" + hb + b"\r")]), hb,
+         [b"--" + hb[:4], b"-", b"--", b"--" + hb + b"\r"]),
+        ("one_byte_boundary_empty_parts", b"---\r\n\r\n---\r\nA: b\r\n\r\n----x\r\n-----", b"-",
+         [b"", b"----x"]),
+        # padding after the first delimiter (0.0.37), which ends no part
+        ("first_boundary_padding", _hand_body(hb, [(h1, d1), (h1, d2)], first_padding=b" \t ", padding=b"\t"),
+         hb, [d1, d2]),
+        ("first_boundary_padding_no_headers", _hand_body(hb, [([], d2)], first_padding=b"\t"), hb, [d2]),
+        # a preamble: the reader's one deviation on a whole body (it refuses; python-multipart skips it)
+        ("preamble_text", b"This is the preamble.\r\n" + _hand_body(hb, [(h1, d2)]), hb, PREAMBLE),
+        ("preamble_after_crlf", b"\r\n\nXYZ--" + hb + b"\r\n" + _hand_body(hb, [(h1, d2)]), hb, PREAMBLE),
+        ("preamble_near_delimiters", b"x\r\n--" + hb + b"X\r\n--" + hb + b" \tx\r\n--" + hb + b"\rx\r\n"
+         + _hand_body(hb, [(h1, d2)]), hb, PREAMBLE),
+        ("preamble_no_boundary", b"just text, no boundary " + hb, hb, PREAMBLE),
         ("one_byte_boundary", _hand_body(b"-", [(h1, b"\r\n-\r\n--x-" + d3)]), b"-", [b"\r\n-\r\n--x-" + d3]),
         ("long_boundary", _hand_body(b"q" * 200, [(h1, d4)]), b"q" * 200, [d4]),
         # refused, at the same byte as python-multipart
@@ -263,6 +322,27 @@ def _bodies() -> list[tuple[str, bytes, bytes, list | None]]:
         ("header_cr_in_name", _hand_body(hb, [([b"A\rb: c"], d2)]), hb, REFUSED),
         ("headers_cr_then_junk", b"--" + hb + b"\r\n\rX" + d2, hb, REFUSED),
         ("headers_endless", b"--" + hb + b"\r\nA: " + b"v" * 40000, hb, REFUSED),
+        # a bare LF in a header line (0.0.37 refuses it in a value too)
+        ("header_lf_in_value", _hand_body(hb, [([b"Lf: a\nb"], d2)]), hb, REFUSED),
+        ("header_lf_ending_value", _hand_body(hb, [(h1 + [b"A: b\n"], d2)]), hb, REFUSED),
+        ("header_lf_starting_value", _hand_body(hb, [([b"A:\nb", h1[0]], d2)]), hb, REFUSED),
+        ("header_lf_after_spaces", _hand_body(hb, [([b"A:   \n"], d2)]), hb, REFUSED),
+        ("header_lf_in_name", _hand_body(hb, [([b"A\nB: c"], d2)]), hb, REFUSED),
+        ("header_lf_line", _hand_body(hb, [(h1 + [b"\nB: c"], d2)]), hb, REFUSED),
+        ("headers_end_with_lf", b"--" + hb + b"\r\n" + h1[0] + b"\r\n\n" + d2 + b"\r\n--" + hb + b"--", hb,
+         REFUSED),
+        ("header_lf_in_long_value", _hand_body(hb, [([b"A: " + b"v" * 3000 + b"\n" + b"v" * 500], d2)]), hb,
+         REFUSED),
+        # padding after the first delimiter or an empty part's, then not CRLF
+        ("first_boundary_padding_then_junk", b"--" + hb + b" \tx\r\n\r\n" + d2 + b"\r\n--" + hb + b"--", hb,
+         REFUSED),
+        ("first_boundary_padding_cr_junk", b"--" + hb + b" \r-\r\n\r\n" + d2 + b"\r\n--" + hb + b"--", hb,
+         REFUSED),
+        ("first_boundary_padding_dashes", b"--" + hb + b"\t--", hb, REFUSED),
+        ("empty_part_padding_then_junk", b"--" + hb + b"\r\n" + h1[0] + b"\r\n\r\n--" + hb + b" x" + d2
+         + b"\r\n--" + hb + b"--", hb, REFUSED),
+        ("empty_part_padding_cr_junk", b"--" + hb + b"\r\n\r\n--" + hb + b"\t\rx\r\n--" + hb + b"--", hb,
+         REFUSED),
     ]
     return out
 
@@ -308,9 +388,18 @@ def test_reader_matches_python_multipart_on_every_chunking(name, body, boundary,
     for chunks in _chunkings(body, boundary, rng):
         results.append(_same(body, boundary, chunks))
     assert len(results) > 8
-    if expected is REFUSED:
+    if expected is PREAMBLE:  # python-multipart skips it: the rest it reads as the reader reads it alone
+        theirs = _Theirs(boundary)
+        got = _run(theirs, [body])
+        first = body.find(b"\r\n--" + boundary + b"\r\n")
+        if first < 0:
+            assert got == (None, False)  # no boundary: finalize refuses it
+        else:
+            ours = _Ours(boundary)
+            assert _run(ours, [body[first + 2:]]) == got == (None, True) and ours.events == theirs.events
+    if expected is REFUSED or expected is PREAMBLE:
         assert all(r is None for r in results), name  # and _same checked both refused at the same chunk
-        with pytest.raises(MultipartError):
+        with pytest.raises(MultipartError, match="start with its boundary" if expected is PREAMBLE else ""):
             _feed_all(boundary, [body])
         return
     assert results[0] is not None and all(r == results[0] for r in results), name
@@ -392,7 +481,8 @@ def _feed_all(boundary: bytes, chunks: list[bytes]):
 
 @pytest.mark.parametrize("body,match", [
     (b"garbage--b\r\n\r\nx\r\n--b--", "start with its boundary"),
-    (b"\r\nXYZ--b\r\n\r\nx\r\n--b--", "start with its boundary"),  # python-multipart skipped XYZ
+    (b"\r\nXYZ--b\r\n\r\nx\r\n--b--", "start with its boundary"),  # a preamble: python-multipart skips it
+    (b"XYZ\r\n--b\r\n\r\nx\r\n--b--", "start with its boundary"),  # the same
     (b"-b\r\n\r\nx\r\n--b--", "start with its boundary"),
     (b"--c\r\n\r\nx\r\n--b--", "start with its boundary"),
     (b"--bX\r\n", "no CRLF after the first boundary"),
@@ -403,6 +493,12 @@ def _feed_all(boundary: bytes, chunks: list[bytes]):
     (b"--b\r\nBad Name: v\r\n\r\nx\r\n--b--", "not 'name: value'"),
     (b"--b\r\n: v\r\n\r\nx\r\n--b--", "not 'name: value'"),
     (b"--b\r\nA: b\rc\r\n\r\nx\r\n--b--", "CR without LF"),
+    (b"--b\r\nA: b\nc\r\n\r\nx\r\n--b--", "LF without CR"),
+    (b"--b\r\nA: " + b"v" * 300 + b"\n\r\n\r\nx\r\n--b--", "LF without CR"),
+    (b"--b \tx\r\n\r\nx\r\n--b--", "padding"),
+    (b"--b\r\nA: v\r\n\r\n--b x", "padding"),
+    (b"--b \t", "ended before"),
+    (b"--b\r\nA: v\r\n\r\n--b", "ended before"),
     (b"--b\r\n\r\nx\r\n--b \tz", "padding"),
     (b"--b\r\n\r\nx\r\n--b", "ended before"),
     (b"--b\r\n\r\nx", "ended before"),
@@ -540,6 +636,7 @@ def test_a_declared_length_over_the_cap_is_413_before_a_byte_is_read(make_client
     b"garbage",
     b"--b\r\n" + _DISP + b"\r\n\r\n" + PLY,  # no closing boundary: the upload was cut short
     b"--b\r\nBad Header\r\n\r\n" + PLY + b"\r\n--b--",
+    b"--b\r\n" + _DISP + b"\nX-Bare-Lf: v\r\n\r\n" + PLY + b"\r\n--b--",  # a bare LF in a header line
     b"--b\r\n" + b"".join(b"H%d: v\r\n" % i for i in range(9)) + b"\r\n" + PLY + b"\r\n--b--",
     b"--b\r\n" + _DISP + b"\r\n\r\n" + PLY + b"\r\n--b  junk\r\n",
     b"",
