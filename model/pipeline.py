@@ -141,6 +141,7 @@ class RegistrationOptions:
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
+    tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -276,6 +277,7 @@ class TemplateEstimate:
     point_labels: np.ndarray | None = None  # (M,) template point nearest to each working point (eq. 5)
     point_offsets: np.ndarray | None = None  # (M,) that point's predicted offset norm (normalised units)
     tilt: str = "upright"  # the TILTS entry applied before the yaw
+    fit: tuple[BodyParams, dict] | None = None  # the body fitted to ``points``, where a ranking already did it
 
 
 def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
@@ -335,6 +337,28 @@ def stage_fit(engine: Engine, points_metric: np.ndarray,
     pts = torch.as_tensor(points_metric, dtype=torch.float32, device=engine.device)
     w = None if weights is None else torch.as_tensor(weights, dtype=torch.float32, device=engine.device)
     return fit_to_points(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior, point_weights=w)
+
+
+def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
+                      work_metric: np.ndarray, kind: str,
+                      view_axis: np.ndarray | None = None) -> list[tuple[float, TemplateEstimate]]:
+    """``(score, estimate)`` best first, each estimate with its ``fit`` filled in: the body fitted to its 690
+    points, scored by how it lies on the scan (``surface_fit`` in the direction ``kind`` trusts, plus the
+    silhouette overshoot for a single view seen along ``view_axis``).
+
+    The screening (``stage_orient``) ranks orientations by the pristine field's votes; for a person neither
+    upright nor lying flat it can rank a wrong tilt first (realval shape 10, a kick, as points or with 5 mm of
+    noise: ``z_up`` or ``x_up`` first, the tilt that fits second or third). After NF-ICP and the fit, the
+    body that lies on the scan tells them apart."""
+    ranked = []
+    for est in estimates:
+        est.fit = stage_fit(engine, norm.normalized_to_metres(est.points), est.weights)
+        verts = body_vertices(engine, est.fit[0])
+        score = surface_fit(verts, work_metric, kind)[0]
+        if view_axis is not None:
+            score += silhouette_overshoot(verts[::4], work_metric, view_axis)
+        ranked.append((score, est))
+    return sorted(ranked, key=lambda r: r[0])
 
 
 def scan_part_labels(engine: Engine, est: TemplateEstimate, max_offset: float) -> np.ndarray | None:
@@ -479,7 +503,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     for est in estimates:
         template_metric = norm.normalized_to_metres(est.points)
         t0 = time.perf_counter()
-        fitted, fit_info = stage_fit(engine, template_metric, est.weights)
+        fitted, fit_info = est.fit or stage_fit(engine, template_metric, est.weights)
         t1 = time.perf_counter()
         timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
         target, labels = refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)
@@ -602,11 +626,10 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     tried = [est.yaw for est in estimates]
     retries = []
 
-    def better_of(outcome: FitOutcome, yaw: float, tilt: str = "upright") -> FitOutcome:
-        """Estimate, fit and refine at one more orientation; the better surface wins."""
-        retry = stage_fit_and_refine(engine, [stage_estimate(engine, pts_norm, yaw, opts, tilt)], norm,
-                                     work_metric, opts, timings, view_axis)
-        retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
+    def better_of(outcome: FitOutcome, est: TemplateEstimate) -> FitOutcome:
+        """Fit and refine one more orientation's estimate; the better surface wins."""
+        retry = stage_fit_and_refine(engine, [est], norm, work_metric, opts, timings, view_axis)
+        retries.append({"yaw": round(est.yaw, 3), **({} if est.tilt == "upright" else {"tilt": est.tilt}),
                         "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
         return retry if retry.surface_distance < outcome.surface_distance else outcome
 
@@ -618,18 +641,25 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
             break
         progress("retry", 0.70)
         tried.append(yaw)
-        outcome = better_of(outcome, yaw)
+        outcome = better_of(outcome, stage_estimate(engine, pts_norm, yaw, opts))
     if outcome.coverage < opts.retry_coverage and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
-        # scan laid on each side (half the yaws each) and fit the best-ranked tilted orientation.
+        # scan laid on each side (half the yaws each), estimate and fit the best-ranked tilted orientations,
+        # and refine the one whose fitted body lies best on the scan.
         progress("retry", 0.80)
         t0 = time.perf_counter()
         tilted = sorted((r, y, t) for t in TILTS if t != "upright"
                         for r, y in stage_orient(engine, pts_norm, norm, opts, tilt=t,
                                                  yaws=max(1, opts.screen_yaws // 2)))
         timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
-        _, yaw, tilt = tilted[0]
-        outcome = better_of(outcome, yaw, tilt)
+        t0 = time.perf_counter()
+        ranked = stage_rank_by_fit(engine, [stage_estimate(engine, pts_norm, y, opts, t)
+                                            for _, y, t in tilted[:max(1, opts.tilt_candidates)]],
+                                   norm, work_metric, opts.kind, view_axis)
+        timings["rank_tilted"] = round(time.perf_counter() - t0, 3)
+        metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
+                                        for score, est in ranked]
+        outcome = better_of(outcome, ranked[0][1])
     if retries:
         metrics["retries"] = retries
     metrics.update(outcome.info)

@@ -167,20 +167,43 @@ def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
     np.testing.assert_allclose(rot @ np.array([0, 0, 1.0]), [0, 1, 0], atol=1e-12)
 
 
-def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
-    # A body lying on its back, scanned with +Y up: no turn about +Y stands it up for the network (realval
-    # shape 32, a leap with the torso near horizontal, failed the same way). The upright orientations cover
-    # little of the scan, so the retry lays the scan on its sides and keeps the tilt that fits.
+def _lying_body(engine) -> tuple[np.ndarray, np.ndarray]:
+    """A body lying on its back, head towards -Z, legs apart: its (V, 3) vertices and an 8,000-point scan."""
     pose = torch.zeros(1, 69)
-    pose[0, 0:3], pose[0, 3:6] = torch.tensor([-0.5, 0.0, 0.2]), torch.tensor([0.4, 0.0, -0.2])  # legs apart
-    orient = [-np.pi / 2, 0.0, 0.0]  # head towards -Z
+    pose[0, 0:3], pose[0, 3:6] = torch.tensor([-0.5, 0.0, 0.2]), torch.tensor([0.4, 0.0, -0.2])
+    orient = [-np.pi / 2, 0.0, 0.0]
     truth = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([orient]),
                        transl=torch.tensor([[0.1, 0.0, -0.2]]), scale=torch.ones(1, 1))
     verts = body_vertices(engine, truth)
     body = SyntheticBody(np.zeros(10), pose[0].numpy(), np.array(orient), verts, engine.body_model.faces)
-    points = make_scan(body, ScanOptions(num_points=8000, noise=0.002), np.random.default_rng(6)).points
+    return verts, make_scan(body, ScanOptions(num_points=8000, noise=0.002), np.random.default_rng(6)).points
+
+
+def test_the_tilted_orientation_whose_fitted_body_lies_on_the_scan_ranks_first_and_its_fit_is_reused(engine):
+    from model.pipeline import stage_estimate, stage_rank_by_fit
+
+    verts, points = _lying_body(engine)
+    pts, norm = normalize(points)
+    work = norm.normalized_to_metres(pts)
+    opts = RegistrationOptions(arm_restarts=False, limb_search=False, part_refine_iters=0, chamfer_iters=10)
+    # head down (z_up) and head up (minus_z_up, the body's own way up), the wrong one first
+    estimates = [stage_estimate(engine, pts, 0.0, opts, tilt) for tilt in ("z_up", "minus_z_up")]
+    ranked = stage_rank_by_fit(engine, estimates, norm, work, "full")
+    assert [est.tilt for _, est in ranked] == ["minus_z_up", "z_up"], [(s, e.tilt) for s, e in ranked]
+    assert ranked[0][0] < 0.5 * ranked[1][0]
+    fitted = body_vertices(engine, ranked[0][1].fit[0])
+    assert np.linalg.norm(fitted - verts, axis=1).mean() < 0.08  # the fit alone, before any refinement
+    outcome = stage_fit_and_refine(engine, [ranked[0][1]], norm, work, opts, {})
+    assert outcome.fitted is ranked[0][1].fit[0]  # fitted once, not again
+
+
+def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
+    # A body lying on its back, scanned with +Y up: no turn about +Y stands it up for the network (realval
+    # shape 32, a leap with the torso near horizontal, failed the same way). The upright orientations cover
+    # little of the scan, so the retry lays the scan on its sides and keeps the tilt that fits.
+    verts, points = _lying_body(engine)
     scan = Scan(points=points, faces=None, normals=None, file_type="ply")
-    quick = dict(screen_yaws=4, max_retries=0, arm_restarts=False, limb_search=False)
+    quick = dict(screen_yaws=4, max_retries=0, arm_restarts=False, limb_search=False, tilt_candidates=2)
     reg = register_scan(engine, scan, RegistrationOptions(**quick))
     error = np.linalg.norm(reg.vertices - verts, axis=1).mean()
     assert reg.metrics["tilt"] == "minus_z_up", reg.metrics.get("retries")
