@@ -209,37 +209,18 @@ def tilted_orient(yaw: float, tilt: np.ndarray) -> np.ndarray:
     return (Rotation.from_rotvec([0.0, yaw, 0.0]) * Rotation.from_rotvec(tilt)).as_rotvec()
 
 
-def sample_tilts(n: int, rng: np.random.Generator, sd: float, wide_share: float = 0.0,
-                 wide_max: float = 0.0) -> np.ndarray:
-    """(n, 2) tilts (rotation-vector x and z components, radians): Gaussian of ``sd`` per axis, except a
-    ``wide_share`` of them leaning by an angle uniform in [0, ``wide_max``] towards a uniform direction.
-
-    The wide ones are for the tilted retry (pipeline.TILTS): it lays a scan on one of its sides in 90-degree
-    steps, so a field that works up to ~55 degrees from upright covers every orientation from one of them
-    (no direction is farther than 54.7 degrees from the nearest of +-X, +-Z and +Y)."""
-    tilts = rng.normal(0.0, sd, (n, 2))
-    if wide_share > 0:
-        wide = rng.uniform(size=n) < wide_share
-        angle = rng.uniform(0.0, wide_max, n)
-        heading = rng.uniform(-np.pi, np.pi, n)
-        lean = np.stack([angle * np.cos(heading), angle * np.sin(heading)], axis=1)
-        tilts = np.where(wide[:, None], lean, tilts)
-    return tilts
-
-
 def make_bodies(body_model: BodyModel, n: int, rng: np.random.Generator, split: str = "train",
-                tilt_sd: float = 0.0, wide_tilt_share: float = 0.0,
-                wide_tilt_max: float = 0.0) -> list[SyntheticBody]:
+                tilt_sd: float = 0.0) -> list[SyntheticBody]:
     """Posed bodies standing on their feet, with a random yaw; with ``tilt_sd`` > 0 (radians), each body is
-    also tilted about the horizontal axes (``sample_tilts``; no random draw when 0, so the held-out sets
-    stay the same)."""
+    also tilted about the horizontal axes by a Gaussian angle of that sd (no random draw when 0, so the
+    held-out sets stay the same)."""
     betas = sample_betas(n, rng, split)
     poses = sample_poses(n, rng, train_extras=split == "train")
     yaws = rng.uniform(-np.pi, np.pi, size=n)
     orient = np.zeros((n, 3))
     orient[:, 1] = yaws
     if tilt_sd > 0:
-        tilts = sample_tilts(n, rng, tilt_sd, wide_tilt_share, wide_tilt_max)
+        tilts = rng.normal(0.0, tilt_sd, (n, 2))
         orient = np.stack([tilted_orient(yaws[i], np.array([tilts[i, 0], 0.0, tilts[i, 1]])) for i in range(n)])
     with torch.no_grad():
         out = body_model(torch.as_tensor(betas), torch.as_tensor(poses, dtype=torch.float32),

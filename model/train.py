@@ -28,10 +28,6 @@ from model.template import Template, build_template
 
 
 TILT_SD = 0.12  # radians (about 7 degrees): real people lean and real scanners are not levelled
-# A fifth of the bodies lean by up to 55 degrees: people kicking, cartwheeling or lying reach the network
-# through the tilted retry's 90-degree turns, which leave up to 55 degrees for the field itself to bridge.
-WIDE_TILT_SHARE = 0.2
-WIDE_TILT_MAX = 0.96  # radians
 
 
 @dataclass
@@ -130,8 +126,7 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
             frac = max(frac, (time.time() - started) / (time.time() - started + deadline - time.time()))
         for group in opt.param_groups:
             group["lr"] = lr * (0.1 + 0.45 * (1 + np.cos(np.pi * min(frac, 1.0))))
-        bodies = [warp_body(b, rng) for b in make_bodies(body_model, batch, rng, split="train", tilt_sd=TILT_SD,
-                                                        wide_tilt_share=WIDE_TILT_SHARE, wide_tilt_max=WIDE_TILT_MAX)]
+        bodies = [warp_body(b, rng) for b in make_bodies(body_model, batch, rng, split="train", tilt_sd=TILT_SD)]
         examples = [make_example(b, template, cfg, rng, num_queries=num_queries) for b in bodies]
         loss = offset_loss(net, *batch_tensors(examples, dev))
         opt.zero_grad(set_to_none=True)

@@ -173,17 +173,3 @@ def test_tilted_bodies_lean_by_about_the_asked_angle_and_zero_tilt_draws_nothing
     a = make_bodies(body_model, 2, np.random.default_rng(4))
     b = make_bodies(body_model, 2, np.random.default_rng(4), tilt_sd=0.0)
     assert np.allclose(a[0].vertices, b[0].vertices) and np.allclose(a[1].global_orient, b[1].global_orient)
-
-
-def test_wide_tilts_lean_up_to_their_bound_in_every_direction_and_the_rest_stay_near_upright():
-    from model.synthetic import sample_tilts
-
-    tilts = sample_tilts(4000, np.random.default_rng(5), sd=0.05, wide_share=0.25, wide_max=0.9)
-    angle = np.linalg.norm(tilts, axis=1)
-    wide = angle > 0.25  # 5 sd of the narrow ones
-    assert 0.16 < wide.mean() < 0.20  # 0.25 x (1 - 0.25 / 0.9) = 0.18: the wide share less those under 0.25 rad
-    assert angle.max() <= 0.9 + 1e-9 and angle.max() > 0.85
-    heading = np.arctan2(tilts[wide, 1], tilts[wide, 0])
-    assert np.histogram(heading, bins=4, range=(-np.pi, np.pi))[0].min() > 0.2 * wide.sum()
-    assert np.allclose(sample_tilts(50, np.random.default_rng(6), 0.05),
-                       np.random.default_rng(6).normal(0.0, 0.05, (50, 2)))  # no wide share: the plain Gaussian
