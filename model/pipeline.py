@@ -343,8 +343,8 @@ def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: N
                       work_metric: np.ndarray, kind: str,
                       view_axis: np.ndarray | None = None) -> list[tuple[float, TemplateEstimate]]:
     """``(score, estimate)`` best first, each estimate with its ``fit`` filled in: the body fitted to its 690
-    points, scored by how it lies on the scan (``surface_fit`` in the direction ``kind`` trusts, plus the
-    silhouette overshoot for a single view seen along ``view_axis``).
+    points, scored by how it lies on the scan (``body_score``: for a single view seen along ``view_axis``,
+    the silhouette overshoot counts too).
 
     The screening (``stage_orient``) ranks orientations by the pristine field's votes; for a person neither
     upright nor lying flat it can rank a wrong tilt first (realval shape 10, a kick, as points or with 5 mm of
@@ -353,11 +353,7 @@ def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: N
     ranked = []
     for est in estimates:
         est.fit = stage_fit(engine, norm.normalized_to_metres(est.points), est.weights)
-        verts = body_vertices(engine, est.fit[0])
-        score = surface_fit(verts, work_metric, kind)[0]
-        if view_axis is not None:
-            score += silhouette_overshoot(verts[::4], work_metric, view_axis)
-        ranked.append((score, est))
+        ranked.append((body_score(body_vertices(engine, est.fit[0]), work_metric, kind, view_axis).score, est))
     return sorted(ranked, key=lambda r: r[0])
 
 
@@ -430,6 +426,26 @@ def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float 
     m2s = float(cKDTree(points).query(verts[::4])[0].mean())
     score = {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
     return score, float((to_body <= within).mean())
+
+
+@dataclass(frozen=True)
+class BodyScore:
+    score: float  # lower is better: the surface distance, plus the silhouette overshoot for a single view
+    coverage: float  # share of the scan points within 2 cm of the body
+    overshoot: float | None  # the silhouette overshoot (m) for a single view, else None
+
+
+def body_score(verts: np.ndarray, points: np.ndarray, kind: str, view_axis: np.ndarray | None = None) -> BodyScore:
+    """How a body (V, 3) lies on scan points (N, 3), metres, as one orientation is compared with another:
+    ``surface_fit`` in the direction the scan ``kind`` trusts, plus, for a single view seen along
+    ``view_axis`` (3,), how far the body reaches out of the view's silhouette (``silhouette_overshoot``).
+
+    Scan-to-model distance lets a body turned the wrong way cover the side the camera saw as well as the
+    right one, but not stay inside its silhouette. Only between orientations: among one orientation's
+    refinement starts the overshoot chose worse on synthetic views (2 of 6, by ~1 cm)."""
+    score, coverage = surface_fit(verts, points, kind)
+    overshoot = None if view_axis is None else silhouette_overshoot(verts[::4], points, view_axis)
+    return BodyScore(score + (overshoot or 0.0), coverage, overshoot)
 
 
 @dataclass
@@ -548,19 +564,17 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
             ref_info["parts"] = part_info
             verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
-            score, coverage = surface_fit(verts, work_metric, opts.kind)
+            score, _ = surface_fit(verts, work_metric, opts.kind)
             scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "start": start_name,
                            "surface_distance_m": round(score, 5), "by_start": by_start, "limb_search": search_record})
             if mine is None or score < mine[0]:
-                mine = (score, coverage, start_name, params, displacements, ref_info, verts)
-        score, coverage, start_name, params, displacements, ref_info, verts = mine
-        if view_axis is not None:
-            # One orientation against another, for a single view: scan-to-model lets a body turned the wrong way
-            # cover the side the camera saw as well as the right one, but not stay inside its silhouette. Only
-            # here: among one orientation's starts it chose worse on synthetic views (2 of 6, by ~1 cm).
-            overshoot = silhouette_overshoot(verts[::4], work_metric, view_axis)
-            score += overshoot
-            ref_info["silhouette_overshoot_m"] = round(overshoot, 5)
+                mine = (score, start_name, params, displacements, ref_info, verts)
+        _, start_name, params, displacements, ref_info, verts = mine
+        # one orientation against another: the silhouette overshoot counts here, not among the starts above
+        judged = body_score(verts, work_metric, opts.kind, view_axis)
+        score, coverage = judged.score, judged.coverage
+        if judged.overshoot is not None:
+            ref_info["silhouette_overshoot_m"] = round(judged.overshoot, 5)
         if best is None or score < best[0]:
             best = (score, FitOutcome(fitted, params, displacements, template_metric,
                                       {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,

@@ -82,9 +82,8 @@ def test_the_pipeline_takes_a_single_view_as_partial_unless_told_otherwise(body_
     assert stage_scan_kind(view, RegistrationOptions(kind="partial"))[1] is not None
 
 
-def test_a_body_that_sticks_out_of_a_single_view_s_silhouette_is_told_from_one_inside_it(body_model, rng):
-    # a body posed as seen stays inside the view's silhouette; one with its arms out to the side reaches where
-    # the camera saw nothing; either way along the view axis
+def _arms_down_view_and_t_pose(body_model, rng):
+    """A body with its arms down, one view of it (camera axis, depth-image points) and the same body in T pose."""
     import torch
 
     from model.synthetic import KEY_POSES
@@ -94,6 +93,25 @@ def test_a_body_that_sticks_out_of_a_single_view_s_silhouette_is_told_from_one_i
         seen, other = body_model(torch.zeros(2, 10), poses, torch.zeros(2, 3)).vertices.numpy().astype(np.float64)
     camera = np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
     view = _depth_image(_surface(SimpleNamespace(vertices=seen, faces=body_model.faces), rng, 20000), camera)
+    return seen, other, camera, view
+
+
+def test_a_body_that_sticks_out_of_a_single_view_s_silhouette_is_told_from_one_inside_it(body_model, rng):
+    # a body posed as seen stays inside the view's silhouette; one with its arms out to the side reaches where
+    # the camera saw nothing; either way along the view axis
+    seen, other, camera, view = _arms_down_view_and_t_pose(body_model, rng)
     for axis in (camera, -camera):
         inside, outside = silhouette_overshoot(seen, view, axis), silhouette_overshoot(other, view, axis)
         assert inside < 0.008 and outside > 0.03, (inside, outside)
+
+
+def test_body_score_counts_the_silhouette_overshoot_only_for_a_single_view(body_model, rng):
+    # the score that compares orientations: for a single view a body reaching out of the silhouette pays for it
+    from model.pipeline import body_score
+
+    seen, other, camera, view = _arms_down_view_and_t_pose(body_model, rng)
+    inside, outside = body_score(seen, view, "partial", camera), body_score(other, view, "partial", camera)
+    assert inside.score < outside.score and inside.coverage > 0.9 > outside.coverage, (inside, outside)
+    assert outside.overshoot > 0.03
+    plain = body_score(other, view, "partial")
+    assert plain.overshoot is None and abs(outside.score - plain.score - outside.overshoot) < 1e-9
