@@ -339,6 +339,19 @@ def stage_fit(engine: Engine, points_metric: np.ndarray,
     return fit_to_points(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior, point_weights=w)
 
 
+def stage_fit_batch(engine: Engine, points_metric: list[np.ndarray],
+                    weights: list[np.ndarray | None]) -> list[tuple[BodyParams, dict]]:
+    """``stage_fit`` of several (690, 3) targets at once (``fit_to_points_batch``: the same fits up to float
+    summation order, at about one fit's per-step overhead); a target without weights weighs its points alike."""
+    pts = torch.as_tensor(np.stack(points_metric), dtype=torch.float32, device=engine.device)
+    w = None
+    if any(x is not None for x in weights):
+        w = torch.as_tensor(np.stack([np.ones(len(p)) if x is None else x for p, x in zip(points_metric, weights)]),
+                            dtype=torch.float32, device=engine.device)
+    return fit_to_points_batch(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior,
+                               point_weights=w)
+
+
 def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
                       work_metric: np.ndarray, kind: str,
                       view_axis: np.ndarray | None = None) -> list[tuple[float, TemplateEstimate]]:
@@ -350,10 +363,12 @@ def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: N
     upright nor lying flat it can rank a wrong tilt first (realval shape 10, a kick, as points or with 5 mm of
     noise: ``z_up`` or ``x_up`` first, the tilt that fits second or third). After NF-ICP and the fit, the
     body that lies on the scan tells them apart."""
+    fits = stage_fit_batch(engine, [norm.normalized_to_metres(est.points) for est in estimates],
+                           [est.weights for est in estimates])
     ranked = []
-    for est in estimates:
-        est.fit = stage_fit(engine, norm.normalized_to_metres(est.points), est.weights)
-        ranked.append((body_score(body_vertices(engine, est.fit[0]), work_metric, kind, view_axis).score, est))
+    for est, fit in zip(estimates, fits):
+        est.fit = fit
+        ranked.append((body_score(body_vertices(engine, fit[0]), work_metric, kind, view_axis).score, est))
     return sorted(ranked, key=lambda r: r[0])
 
 
