@@ -39,12 +39,16 @@ def scan_tree(points: np.ndarray) -> cKDTree:
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
-def clutter_threshold(vertices: np.ndarray, relative: float = 0.08) -> float:
-    """A distance that scales with the registered body: 8% of its largest side (~14 cm for an adult).
+def clutter_threshold(vertices: np.ndarray, relative: float = 0.16) -> float:
+    """A distance that scales with the registered body: 16% of its largest side (~29 cm for an adult).
 
-    Clutter that does not touch the person is found before the fit (``model.clutter``); this threshold only
-    catches what touches it. A scan point a few cm off the fitted body is a fit error, not clutter: labelling
-    it -1 would lose its correspondence (measured on realval: 5-10% of body points at 3%)."""
+    Clutter that does not touch the person (a floor, objects apart from them) is found before the fit
+    (``model.clutter``) and labelled through ``known_clutter``; this threshold only catches what the fit
+    could not explain and nothing flagged before it. On real people such points are mostly a limb the fit
+    left uncovered, not clutter, and a point labelled -1 loses its correspondence altogether: at 8% (~14 cm)
+    the realval clean scans lost up to 6.3% of a person's points to clutter (2 shapes over 2%) and the mean
+    pairwise error was 6.40 cm; at 16%, at most 0.5% and 6.02 cm, while 96.3% of the clutter variant's floor
+    and box points stay labelled -1 (98.3% at 8%; session 20, the same registrations relabelled)."""
     return relative * float((vertices.max(0) - vertices.min(0)).max())
 
 

@@ -10,8 +10,9 @@ def test_scan_body_correspondences_match_truth_and_flag_clutter(body_model, rng)
     corr = scan_body_correspondences(scan.points, body.vertices)
     body_pts = scan.vertex_of_point >= 0
     # clutter far from the body is refused; body points find a vertex within 2 cm of their true one
-    far = ~body_pts & (np.linalg.norm(scan.points[:, None] - body.vertices[None, ::50], axis=2).min(1) > 0.25)
-    assert (corr.scan_to_template[far] == -1).all()
+    assert 0.2 < corr.clutter_threshold < 0.35  # 16% of an adult's height
+    far = ~body_pts & (np.linalg.norm(scan.points[:, None] - body.vertices[None, ::50], axis=2).min(1) > 0.4)
+    assert far.sum() > 50 and (corr.scan_to_template[far] == -1).all()
     assert (corr.scan_to_template[body_pts] >= 0).mean() > 0.99
     d = np.linalg.norm(body.vertices[corr.scan_to_template[body_pts]] - body.vertices[scan.vertex_of_point[body_pts]], axis=1)
     assert np.median(d) < 0.02
@@ -59,3 +60,29 @@ def test_quality_flags_a_bad_registration(body_model, rng):
     bad = registration_quality(scan.points, wrong, scan_body_correspondences(scan.points, wrong))
     assert good["ok"] and good["scan_within_2cm"] > 0.95 and good["labelled_clutter"] < 0.01
     assert not bad["ok"] and bad["scan_within_2cm"] < good["scan_within_2cm"] - 0.3
+
+
+def test_a_limb_the_fit_left_off_the_scan_keeps_its_points_and_lowers_the_coverage(body_model, rng):
+    # the fitted body's right hand and forearm 20 cm off the scan's: their scan points are a fit error, not
+    # clutter, so they keep a correspondence (labelled -1 they would lose it), and the quality shows the miss
+    from model.correspond import registration_quality
+
+    import torch
+
+    from model.synthetic import KEY_POSES, SyntheticBody
+
+    pose = torch.as_tensor(KEY_POSES["t_pose"], dtype=torch.float32)[None]
+    with torch.no_grad():
+        v = body_model(torch.zeros(1, 10), pose, torch.zeros(1, 3)).vertices[0].numpy().astype(np.float64)
+    body = SyntheticBody(np.zeros(10), pose[0].numpy(), np.zeros(3), v, body_model.faces)
+    scan = make_scan(body, ScanOptions(num_points=4000, noise=0.0), rng)
+    verts = body.vertices.copy()
+    hand = verts[:, 0] > 0.6 * verts[:, 0].max()  # one forearm and hand, held out to the side
+    verts[hand] += [0.0, 0.2, 0.0]
+    corr = scan_body_correspondences(scan.points, verts)
+    on_hand = np.isin(scan.vertex_of_point, np.flatnonzero(hand))
+    from scipy.spatial import cKDTree
+    off = on_hand & (cKDTree(verts).query(scan.points)[0] > 0.15)
+    assert off.sum() > 10 and (corr.scan_to_template[off] >= 0).all()
+    quality = registration_quality(scan.points, verts, corr)
+    assert quality["labelled_clutter"] < 0.005 and quality["scan_within_2cm"] < 1.0 - 0.5 * off.mean()
