@@ -26,7 +26,7 @@ from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
 from model.clutter import clutter_mask
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
-from model.fitting import BodyParams, fit_to_points, fit_to_points_batch, refine_chamfer_batch, refine_detail
+from model.fitting import BodyParams, fit_to_points_batch, refine_chamfer_batch, refine_detail
 from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, start_points, vertex_descent,
                          vote_template_points)
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
@@ -334,15 +334,15 @@ def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: Registr
 
 def stage_fit(engine: Engine, points_metric: np.ndarray,
               weights: np.ndarray | None = None) -> tuple[BodyParams, dict]:
-    pts = torch.as_tensor(points_metric, dtype=torch.float32, device=engine.device)
-    w = None if weights is None else torch.as_tensor(weights, dtype=torch.float32, device=engine.device)
-    return fit_to_points(engine.body_model, engine.checkpoint.template.indices, pts, engine.prior, point_weights=w)
+    """The body fitted to the (690, 3) metric template points, each weighted by ``weights`` (690,) or alike."""
+    return stage_fit_batch(engine, [points_metric], [weights])[0]
 
 
 def stage_fit_batch(engine: Engine, points_metric: list[np.ndarray],
                     weights: list[np.ndarray | None]) -> list[tuple[BodyParams, dict]]:
-    """``stage_fit`` of several (690, 3) targets at once (``fit_to_points_batch``: the same fits up to float
-    summation order, at about one fit's per-step overhead); a target without weights weighs its points alike."""
+    """``stage_fit`` of several (690, 3) targets at once (``fit_to_points_batch``: the same fits as one by one up
+    to float summation order, at about one fit's per-step overhead); a target without weights weighs its points
+    alike."""
     pts = torch.as_tensor(np.stack(points_metric), dtype=torch.float32, device=engine.device)
     w = None
     if any(x is not None for x in weights):

@@ -63,12 +63,12 @@ def test_quality_flags_a_bad_registration(body_model, rng):
 
 
 def test_a_limb_the_fit_left_off_the_scan_keeps_its_points_and_lowers_the_coverage(body_model, rng):
-    # the fitted body's right hand and forearm 20 cm off the scan's: their scan points are a fit error, not
-    # clutter, so they keep a correspondence (labelled -1 they would lose it), and the quality shows the miss
-    from model.correspond import registration_quality
-
+    # the fitted body's forearm and hand 20 cm off the scan's: their scan points are a fit error, not clutter,
+    # so they keep a correspondence (labelled -1 they would lose it), and the quality shows the miss
     import torch
+    from scipy.spatial import cKDTree
 
+    from model.correspond import registration_quality
     from model.synthetic import KEY_POSES, SyntheticBody
 
     pose = torch.as_tensor(KEY_POSES["t_pose"], dtype=torch.float32)[None]
@@ -81,7 +81,6 @@ def test_a_limb_the_fit_left_off_the_scan_keeps_its_points_and_lowers_the_covera
     verts[hand] += [0.0, 0.2, 0.0]
     corr = scan_body_correspondences(scan.points, verts)
     on_hand = np.isin(scan.vertex_of_point, np.flatnonzero(hand))
-    from scipy.spatial import cKDTree
     off = on_hand & (cKDTree(verts).query(scan.points)[0] > 0.15)
     assert off.sum() > 10 and (corr.scan_to_template[off] >= 0).all()
     quality = registration_quality(scan.points, verts, corr)
