@@ -30,6 +30,17 @@ from model.template import Template, build_template
 TILT_SD = 0.12  # radians (about 7 degrees): real people lean and real scanners are not levelled
 
 
+@torch.no_grad()
+def ema_update(average: dict[str, torch.Tensor], net: torch.nn.Module, decay: float) -> None:
+    """average <- decay * average + (1 - decay) * weights, in place, for every floating tensor of ``net``'s
+    state (an exponential moving average of the weights; integer buffers are copied)."""
+    for name, value in net.state_dict().items():
+        if value.is_floating_point():
+            average[name].mul_(decay).add_(value.detach(), alpha=1.0 - decay)
+        else:
+            average[name].copy_(value)
+
+
 @dataclass
 class Example:
     grid: np.ndarray  # (C, G, G, G)
@@ -71,7 +82,8 @@ def offset_loss(net: LVD16, grid, queries, targets) -> torch.Tensor:
 def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, batch: int = 4,
           lr: float = 3e-4, device: str = "auto", seed: int = 0, cfg: NetworkConfig | None = None,
           num_queries: int = 1500, export: str | Path | None = None, log_every: int = 10,
-          save_every: int = 50, body_model: BodyModel | None = None, init: str | Path | None = None) -> dict:
+          save_every: int = 50, body_model: BodyModel | None = None, init: str | Path | None = None,
+          ema: float = 0.0) -> dict:
     """Train (or resume from ``out_dir/last.pt``) until ``steps`` or ``minutes`` run out.
 
     ``init``: a shipped checkpoint whose weights (and network configuration) a new run starts from, with a
@@ -81,6 +93,11 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
     Writes ``out_dir/last.pt`` (weights, optimiser, RNG state) every ``save_every`` steps,
     ``out_dir/log.jsonl`` (one line per ``log_every`` steps), and at the end the shippable checkpoint at
     ``export`` (default ``out_dir/lvd16.pt``). Returns a summary dict.
+
+    ``ema`` > 0: the exported weights are an exponential moving average of the weights (decay ``ema`` a step),
+    starting from the initial ones, instead of the last step's. Fine-tuning from a shipped checkpoint, the
+    last weights of runs 9-11 each broke one or two real shapes that the start handled (session 20); an
+    average over the last ~1/(1 - ema) steps, which keeps a share of the start, moves less at random.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -105,9 +122,12 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     rng = np.random.default_rng(seed)
     step, elapsed = 0, 0.0
+    average = {k: v.detach().clone() for k, v in net.state_dict().items()} if ema > 0 else None
     if last.exists():
         state = load_training_state(last, map_location=dev)
         net.load_state_dict(state["net"])
+        if average is not None:
+            average = {k: v.to(dev) for k, v in state.get("ema", state["net"]).items()}
         opt.load_state_dict(state["opt"])
         rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
@@ -132,6 +152,8 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if average is not None:
+            ema_update(average, net, ema)
         step += 1
         running.append(loss.item())
         if step % log_every == 0:
@@ -140,33 +162,37 @@ def train(out_dir: str | Path, steps: int = 3000, minutes: float | None = None, 
             log.flush()
             running = []
         if step % save_every == 0 or step >= steps:
-            _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta)
-    _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta)
+            _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta, average)
+    _save_state(last, net, opt, rng, step, time.time() - started, cfg, init_meta, average)
     log.close()
     meta = {"body_model": body_model.name, "body_model_fingerprint": body_model_fingerprint(body_model),
             "steps": step, "batch": batch, "num_queries": num_queries, "lr": lr, "seed": seed,
             "train_wall_s": round(time.time() - started, 1), "device": str(dev),
-            "torch_threads": torch.get_num_threads(), **init_meta}
+            "torch_threads": torch.get_num_threads(), **({"ema": ema} if average is not None else {}), **init_meta}
+    if average is not None:
+        net.load_state_dict(average)
     ckpt_id = save_checkpoint(export or out / "lvd16.pt", net.cpu(), template, meta)
     return dict(meta, id=ckpt_id)
 
 
 def _save_state(path: Path, net, opt, rng, step: int, elapsed: float, cfg: NetworkConfig,
-                init_meta: dict | None = None) -> None:
+                init_meta: dict | None = None, average: dict | None = None) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(), "step": step, "elapsed": elapsed,
-                "config": cfg.to_dict(), "init_meta": init_meta or {}}, tmp)
+                "config": cfg.to_dict(), "init_meta": init_meta or {},
+                **({"ema": average} if average is not None else {})}, tmp)
     tmp.replace(path)
 
 
 def export_checkpoint(run_dir: str | Path, path: str | Path, body_model: BodyModel | None = None) -> str:
-    """Write the shippable checkpoint from a run's ``last.pt`` (e.g. while the run is still going)."""
+    """Write the shippable checkpoint from a run's ``last.pt`` (e.g. while the run is still going): its
+    moving average of the weights when the run keeps one (``train(ema=...)``), else its last weights."""
     state = load_training_state(Path(run_dir) / "last.pt")
     body_model = body_model or load_body_model()
     template = build_template(body_model.v_template.numpy(), body_model.faces)
     net = LVD16(NetworkConfig.from_dict(state["config"]), template.segments)
-    net.load_state_dict(state["net"])
+    net.load_state_dict(state.get("ema", state["net"]))
     meta = {"body_model": body_model.name, "body_model_fingerprint": body_model_fingerprint(body_model),
             "steps": state["step"], "train_wall_s": round(state["elapsed"], 1), **state.get("init_meta", {})}
     return save_checkpoint(path, net, template, meta)

@@ -50,7 +50,7 @@ def _train(args) -> int:
     from model.train import train
 
     summary = train(args.out, steps=args.steps, minutes=args.minutes, batch=args.batch, lr=args.lr,
-                    device=args.device, seed=args.seed, export=args.export, init=args.init)
+                    device=args.device, seed=args.seed, export=args.export, init=args.init, ema=args.ema)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", default=None,
                    help="start a new run from this checkpoint's weights (fresh optimiser), e.g. the shipped "
                         "model/checkpoints/lvd16.pt; ignored when --out already holds a run to resume")
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="export a moving average of the weights with this decay per step (e.g. 0.999); "
+                        "0 (default): the last step's weights")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("evaluate", help="the ablation table on the held-out synthetic set")

@@ -5,7 +5,9 @@ import torch
 
 from model.checkpoint import load_checkpoint
 from model.network import LVD16, NetworkConfig, clamp_offsets, distance_grid
-from model.train import batch_tensors, make_bodies, make_example, offset_loss, train
+from model.checkpoint import load_training_state
+from model.train import (batch_tensors, ema_update, export_checkpoint, make_bodies, make_example, offset_loss,
+                         train)
 
 SMALL = NetworkConfig(grid=16, stages=(8, 16), trunk=32, head=16)
 
@@ -75,3 +77,34 @@ def test_a_new_run_can_start_from_a_shipped_checkpoint(tmp_path, body_model):
     # lr 0: Adam moves nothing, so the new run holds exactly the weights it started from
     for k, v in start.network.state_dict().items():
         assert torch.equal(v, resumed.network.state_dict()[k]), k
+
+
+def test_ema_update_is_the_weighted_average_and_copies_integer_buffers():
+    net = torch.nn.BatchNorm1d(3)
+    average = {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.no_grad():
+        net.weight.fill_(3.0)
+        net.num_batches_tracked.fill_(7)
+    ema_update(average, net, 0.75)
+    assert torch.allclose(average["weight"], torch.full((3,), 0.75 * 1.0 + 0.25 * 3.0))
+    assert int(average["num_batches_tracked"]) == 7
+
+
+def test_an_ema_run_exports_the_average_between_its_start_and_its_last_weights(tmp_path, body_model):
+    first = tmp_path / "first"
+    train(first, steps=1, batch=1, cfg=SMALL, num_queries=100, device="cpu")
+    start = load_checkpoint(first / "lvd16.pt", body_model=body_model).network.state_dict()
+    out = tmp_path / "ema"
+    summary = train(out, steps=3, batch=1, num_queries=100, device="cpu", init=first / "lvd16.pt", lr=1e-2,
+                    ema=0.5, save_every=1)
+    assert summary["ema"] == 0.5
+    last = load_training_state(out / "last.pt")["net"]
+    exported = load_checkpoint(out / "lvd16.pt", body_model=body_model).network.state_dict()
+    moved = [k for k, v in start.items() if v.is_floating_point() and not torch.equal(v, last[k])]
+    assert moved  # training changed the weights
+    for k in moved:  # the export is neither the start nor the last step, but lies between them
+        assert not torch.equal(exported[k], last[k]) and not torch.equal(exported[k], start[k]), k
+    # export_checkpoint from the saved state writes the same average
+    export_checkpoint(out, tmp_path / "again.pt", body_model=body_model)
+    again = load_checkpoint(tmp_path / "again.pt", body_model=body_model).network.state_dict()
+    assert all(torch.equal(again[k], exported[k]) for k in exported)
