@@ -9,6 +9,9 @@ geometric cues, both in the metric Y-up frame:
   accepted only if it spans more than a person's footprint (``min_extent`` in both horizontal directions);
 - ``component_mask``: connected components at ``link`` metres; pieces much smaller than the largest one that
   do not touch it (a box, a chair, scanner noise) are clutter.
+
+An object that touches the person (a box at their foot) passes both; once a body is registered,
+``solid_pieces`` finds it among what the body leaves unexplained.
 """
 
 from __future__ import annotations
@@ -121,3 +124,42 @@ def clutter_mask(points: np.ndarray) -> np.ndarray:
     if mask.mean() > 0.8:  # the "clutter" would be most of the scan: trust the scan instead
         return np.zeros(len(pts), bool)
     return mask
+
+
+def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarray | None = None,
+                 far: float = 0.06, link: float = 0.04, min_share: float = 0.005,
+                 min_thickness: float = 0.05, max_points: int = 20000) -> np.ndarray:
+    """(N,) True for scan points (N, 3), metres, in solid pieces that a registered body (V, 3) leaves
+    unexplained: objects touching the person.
+
+    Candidates are the points (among ``within`` (N,) bool, default all) farther than ``far`` from every body
+    vertex, linked into pieces at ``link``. A piece is an object when it holds at least ``min_share`` of the
+    candidates' pool (the ``within`` points) and is thick in every direction: the standard deviation of its
+    points along its thinnest principal axis is at least ``min_thickness``. What a fit leaves unexplained of
+    a person is a patch of surface or a limb, thin across at least one axis (a forearm ~3 cm, a leg ~4 cm
+    about its axis; a patch of back ~1 cm); a box, a chair or a bag is solid (a 35 cm box: ~10 cm).
+    As in ``component_mask``, the pieces are found on an even subsample of at most ``max_points`` candidates
+    and every candidate takes the side of its nearest subsample point."""
+    pts = np.asarray(points, np.float64)
+    pool = np.ones(len(pts), bool) if within is None else np.asarray(within, bool)
+    out = np.zeros(len(pts), bool)
+    candidates = np.flatnonzero(pool)
+    if len(candidates) == 0:
+        return out
+    dist = cKDTree(np.asarray(body_vertices, np.float64)).query(pts[candidates])[0]
+    candidates = candidates[dist > far]
+    if len(candidates) < max(10, min_share * pool.sum()):
+        return out
+    step = max(1, -(-len(candidates) // max_points))
+    sub = pts[candidates[::step]]
+    min_points = max(10, int(min_share * pool.sum() / step))
+    pairs = cKDTree(sub).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(sub), len(sub)))
+    _, labels = connected_components(graph, directed=False)
+    solid = np.zeros(len(sub), bool)
+    for piece in np.flatnonzero(np.bincount(labels) >= min_points):
+        members = labels == piece
+        thinnest = np.sqrt(max(float(np.linalg.eigvalsh(np.cov(sub[members].T))[0]), 0.0))
+        solid[members] = thinnest >= min_thickness
+    out[candidates] = solid if step == 1 else nearest_labels(sub, solid, pts[candidates], cell=link)
+    return out

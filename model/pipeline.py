@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from model.body_model import BodyModel, body_model_path, load_body_model
 from model.body_transfer import OutputModel, load_template_map
 from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
-from model.clutter import clutter_mask
+from model.clutter import clutter_mask, solid_pieces
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
 from model.fitting import BodyParams, fit_to_points_batch, refine_chamfer_batch, refine_detail
@@ -142,6 +142,8 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    object_pass: bool = True  # in a scene (clutter found before the fit): remove solid objects the registered
+    # body leaves unexplained (``model.clutter.solid_pieces``) and register again
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -207,9 +209,12 @@ def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarra
     and the normalisation of those points alone: a floor must not set the person's size for the network."""
     _, norm = normalize(scan.points, opts.up, opts.units)
     body = ~clutter_mask(norm.to_metres_frame(scan.points))
-    if not body.all():
-        _, norm = normalize(scan.points[body], opts.up, opts.units)
-    return body, norm
+    return body, (norm if body.all() else person_normalization(scan, body, opts))
+
+
+def person_normalization(scan: Scan, body_mask: np.ndarray, opts: RegistrationOptions) -> Normalization:
+    """The normalisation of the scan's person points (``body_mask`` (N,)) alone."""
+    return normalize(scan.points[body_mask], opts.up, opts.units)[1]
 
 
 def stage_scan_kind(work_metric: np.ndarray, opts: RegistrationOptions,
@@ -637,19 +642,70 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
 
     body_mask, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
     metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
+    asked = opts
+    outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress)
+    scan_metric = norm.to_metres_frame(scan.points)
+    if opts.object_pass and not body_mask.all():
+        # The scan is a scene (a floor or objects were found before the fit): an object touching the person
+        # (a box at their foot, a chair) survived that, and the network and the fit took it for body. What the
+        # registered body leaves unexplained and is solid, not a surface patch or a limb, is such an object:
+        # take it out and register the person again.
+        objects = timed("objects", 0.85, lambda: solid_pieces(scan_metric, body_vertices(engine, outcome.params),
+                                                                within=body_mask))
+        metrics["objects_removed_fraction"] = round(float(objects.mean()), 5)
+        if objects.any():
+            t0 = time.perf_counter()
+            body_mask = body_mask & ~objects
+            norm = person_normalization(scan, body_mask, opts)
+            scan_metric = norm.to_metres_frame(scan.points)
+            # the person's orientation stands (what the object changed is a limb or two): one estimate, fit
+            # and refinement there, none of the first pass's screening and retries
+            found = (outcome.info["yaw"], outcome.info.get("tilt", "upright"))
+            outcome, opts = register_person(engine, scan, body_mask, norm, asked, lambda name, frac, fn: fn(),
+                                            {}, metrics, progress, orientation=found)
+            timings["object_pass"] = round(time.perf_counter() - t0, 3)
+    metrics.update(outcome.info)
+    params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
+    verts_metric = body_vertices(engine, params)
+    if displacements is not None:
+        verts_metric = verts_metric + displacements
+    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric,
+                                                                        known_clutter=~body_mask))
+    metrics["clutter_fraction"] = float((corr.scan_to_template < 0).mean())
+    metrics["clutter_threshold_m"] = corr.clutter_threshold
+    metrics["quality"] = registration_quality(scan_metric, verts_metric, corr)
+    return Registration(
+        params=params, vertices=_metric_to_input(norm, verts_metric),
+        template_points=_metric_to_input(norm, template_metric),
+        fitted_vertices=_metric_to_input(norm, body_vertices(engine, outcome.fitted)), correspondences=corr,
+        normalization=norm, metrics=metrics, timings_s=timings)
+
+
+def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Normalization,
+                    opts: RegistrationOptions, timed: Callable, timings: dict, metrics: dict,
+                    progress: Progress, orientation: tuple[float, str] | None = None
+                    ) -> tuple[FitOutcome, RegistrationOptions]:
+    """The body fitted and refined to the scan's person points (``body_mask`` (N,), normalised by ``norm``):
+    working points, scan kind, orientation screening, NF-ICP estimates, fit and refinement, and the retries
+    of a poor fit (another yaw, then the scan laid on its side). Returns the outcome and the options with the
+    scan kind resolved. ``timed(name, frac, fn)`` times a stage into ``timings``; ``metrics`` gets each
+    stage's figures. ``orientation`` (yaw, tilt): estimate at that orientation only, without screening or
+    retries (an orientation already found on the same person)."""
     pts_norm = timed("resample", 0.08, lambda: stage_working_points(
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
     work_metric = norm.normalized_to_metres(pts_norm)
     kind, view_axis = timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics))
     opts = replace(opts, kind=kind)
+    if orientation is not None:
+        est = timed("nficp", 0.30, lambda: stage_estimate(engine, pts_norm, orientation[0], opts, orientation[1]))
+        return stage_fit_and_refine(engine, [est], norm, work_metric, opts, timings, view_axis), opts
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
     estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts)
                                                for _, yaw in orients[:max(1, opts.fit_hypotheses)]])
     metrics["nficp_loss_before"] = estimates[0].losses[0]
     metrics["nficp_loss_after"] = estimates[0].losses[-1]
-    scan_metric = norm.to_metres_frame(scan.points)
     progress("fit", 0.40)
     outcome = stage_fit_and_refine(engine, estimates, norm, work_metric, opts, timings, view_axis)
     tried = [est.yaw for est in estimates]
@@ -691,21 +747,9 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         outcome = better_of(outcome, ranked[0][1])
     if retries:
         metrics["retries"] = retries
-    metrics.update(outcome.info)
-    params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
-    verts_metric = body_vertices(engine, params)
-    if displacements is not None:
-        verts_metric = verts_metric + displacements
-    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric,
-                                                                        known_clutter=~body_mask))
-    metrics["clutter_fraction"] = float((corr.scan_to_template < 0).mean())
-    metrics["clutter_threshold_m"] = corr.clutter_threshold
-    metrics["quality"] = registration_quality(scan_metric, verts_metric, corr)
-    return Registration(
-        params=params, vertices=_metric_to_input(norm, verts_metric),
-        template_points=_metric_to_input(norm, template_metric),
-        fitted_vertices=_metric_to_input(norm, body_vertices(engine, outcome.fitted)), correspondences=corr,
-        normalization=norm, metrics=metrics, timings_s=timings)
+    else:
+        metrics.pop("retries", None)  # a first pass's, when this is the second
+    return outcome, opts
 
 
 def __getattr__(name: str):

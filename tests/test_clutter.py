@@ -2,7 +2,9 @@
 
 import numpy as np
 
-from model.clutter import clutter_mask, component_mask, floor_mask
+from scipy.spatial import cKDTree
+
+from model.clutter import clutter_mask, component_mask, floor_mask, solid_pieces
 from model.synthetic import ScanOptions, make_bodies, make_scan
 
 
@@ -37,3 +39,52 @@ def test_small_pieces_next_to_the_body_stay_far_ones_go(rng):
     far = rng.normal(0, 0.01, (100, 3)) + [1.5, 0, 0]
     mask = component_mask(np.concatenate([blob, near, far]), link=0.04)
     assert not mask[:4100].any() and mask[4100:].all()
+
+
+def _posed(body_model, pose):
+    import torch
+
+    from model.fitting import BodyParams, posed_vertices
+
+    params = BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.zeros(1, 3),
+                        transl=torch.zeros(1, 3), scale=torch.ones(1, 1))
+    return posed_vertices(body_model, params).numpy().astype(np.float64)
+
+
+def _box_surface(rng, corner, side=0.35, n=1500):
+    """Points on the five faces of a box that a scanner sees (not the one on the floor)."""
+    face = rng.integers(5, size=n)
+    uv = rng.uniform(0, side, (n, 2))
+    pts = np.zeros((n, 3))
+    axes = [(0, 1, 2, 0.0), (0, 1, 2, side), (2, 1, 0, 0.0), (2, 1, 0, side), (0, 2, 1, side)]
+    for i, (a, b, c, at) in enumerate(axes):
+        m = face == i
+        pts[m, a], pts[m, b], pts[m, c] = uv[m, 0], uv[m, 1], at
+    return pts + corner
+
+
+def test_an_object_touching_the_foot_is_solid_and_the_person_is_not(body_model, rng):
+    import torch
+
+    body = _posed(body_model, torch.zeros(1, 69))
+    person = body[::2]
+    lo = person.min(0)
+    foot = person[person[:, 1] < lo[1] + 0.05]
+    box = _box_surface(rng, [foot[:, 0].max() - 0.02, lo[1], foot[:, 2].mean() - 0.17])  # against the foot
+    pts = np.concatenate([person, box])
+    assert clutter_mask(pts)[len(person):].mean() < 0.5  # it touches the person: the cues before the fit keep it
+    found = solid_pieces(pts, body)
+    assert found[len(person):].mean() > 0.8 and not found[:len(person)].any()
+
+
+def test_a_limb_the_fit_left_elsewhere_is_not_taken_for_an_object(body_model):
+    import torch
+
+    raised = torch.zeros(1, 69)
+    raised[0, 16 * 3 + 2] = -1.8  # the scan's right arm is raised; the registered body's hangs down
+    raised[0, 1 * 3 + 0] = -1.2  # and its right leg kicks forward
+    scan = _posed(body_model, raised)[::2]
+    body = _posed(body_model, torch.zeros(1, 69))
+    far = cKDTree(body).query(scan)[0] > 0.06
+    assert far.mean() > 0.05  # much of the scan is left unexplained
+    assert not solid_pieces(scan, body).any()

@@ -220,3 +220,32 @@ def test_the_best_start_of_each_family_is_refined_and_a_limb_search_start_only_w
     assert [t[1] for t in starts_to_refine(worse)] == ["arms_at_rest", "arms_at_rest_free"]
     best = tried[:-1] + [(0.05, "limb_search_fit_free"), (0.015, "limb_search_coarse_free")]
     assert [t[1] for t in starts_to_refine(best)][-1] == "limb_search_coarse_free"
+
+
+def test_a_box_against_the_foot_of_a_person_on_a_floor_is_found_after_the_first_fit_and_labelled_clutter(engine):
+    # Before the fit, the floor is found and so are objects apart from the person, but a box touching the
+    # foot joins the person's piece of scan (realval clutter shapes 25 and 39: the foot's leg went into the
+    # box). The registered body leaves the box unexplained and it is solid, so it is taken out and the
+    # person registered again.
+    rng = np.random.default_rng(3)
+    _, body = _a_pose_body(engine)
+    person = make_scan(body, ScanOptions(num_points=6000, noise=0.002), rng).points.astype(np.float64)
+    lo = person.min(0)
+    foot = person[person[:, 1] < lo[1] + 0.05]
+    g = rng.uniform(-1, 1, (3000, 2))
+    floor = np.stack([g[:, 0] + lo[0] + 0.3, np.full(3000, lo[1] - 0.01), g[:, 1] + lo[2] + 0.3], 1)
+    side = 0.35
+    box = rng.uniform(0, side, (1500, 3))
+    box[np.arange(1500), rng.integers(3, size=1500)] = rng.choice([0.0, side], 1500)  # on its faces
+    box += [foot[:, 0].max() - 0.02, lo[1], foot[:, 2].mean() - side / 2]
+    pts = np.concatenate([person, floor, box])
+    quick = dict(screen_yaws=4, max_retries=0, tilt_retry=False, limb_search=False)
+    reg = register_scan(engine, Scan(points=pts, faces=None, normals=None, file_type="ply"),
+                        RegistrationOptions(**quick))
+    labels = reg.correspondences.scan_to_template
+    n = len(person)
+    assert reg.metrics["objects_removed_fraction"] > 0.5 * len(box) / len(pts), reg.metrics
+    # the box, less what touches the foot (within 2 cm of the body: ~11% here); without the object pass 60%
+    assert (labels[n + len(floor):] < 0).mean() > 0.8
+    assert (labels[n:n + len(floor)] < 0).mean() > 0.95 and (labels[:n] < 0).mean() < 0.02
+    assert np.linalg.norm(reg.vertices - body.vertices, axis=1).mean() < 0.04
