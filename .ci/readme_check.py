@@ -145,10 +145,10 @@ def commands(venv: Path, work: Path, log: Path, quick: bool) -> None:
     sh(f"{nficp} correspond examples/scan.ply examples/scan.ply --out {work / 'match'}", log, env=env)
     check_npz(work / "match" / "matches.npz", {"a_to_b", "b_to_a"})
     run = work / "train"
-    sh(f"{nficp} train --out {run} --steps 1 --batch 1 > {work / 'train1.json'}", log, env=env)
-    sh(f"{nficp} train --out {run} --steps 2 --batch 1 > {work / 'train2.json'}", log, env=env)
+    sh(f"{nficp} train --out {run} --steps 1 --batch 1 --ema 0.5 > {work / 'train1.json'}", log, env=env)
+    sh(f"{nficp} train --out {run} --steps 2 --batch 1 --ema 0.5 > {work / 'train2.json'}", log, env=env)
     resumed = json.loads((work / "train2.json").read_text())
-    if resumed.get("steps") != 2 or not (run / "lvd16.pt").is_file():  # resumed at step 1, not restarted
+    if resumed.get("steps") != 2 or resumed.get("ema") != 0.5 or not (run / "lvd16.pt").is_file():  # resumed at step 1, averaging
         raise Failed(f"nficp train did not resume to step 2: {resumed}")
     sh(f"{nficp} evaluate --scans 1 --kinds clean --json > {work / 'eval.json'}", log, env=env)
     json.loads((work / "eval.json").read_text())
