@@ -142,8 +142,8 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
-    object_pass: bool = True  # in a scene (clutter found before the fit): remove solid objects the registered
-    # body leaves unexplained (``model.clutter.solid_pieces``) and register again
+    object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
+    # the registered body leaves unexplained (``model.clutter.solid_pieces``) and register again
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RegistrationOptions":
@@ -645,11 +645,12 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     asked = opts
     outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress)
     scan_metric = norm.to_metres_frame(scan.points)
-    if opts.object_pass and not body_mask.all():
+    if opts.object_pass and not body_mask.all() and opts.kind != "partial":
         # The scan is a scene (a floor or objects were found before the fit): an object touching the person
         # (a box at their foot, a chair) survived that, and the network and the fit took it for body. What the
         # registered body leaves unexplained and is solid, not a surface patch or a limb, is such an object:
-        # take it out and register the person again.
+        # take it out and register the person again. Not for a single view: there the pieces found before the
+        # fit are mostly the person's own (a limb seen apart from the body), and not measured there.
         objects = timed("objects", 0.85, lambda: solid_pieces(scan_metric, body_vertices(engine, outcome.params),
                                                                 within=body_mask))
         metrics["objects_removed_fraction"] = round(float(objects.mean()), 5)
