@@ -3,6 +3,11 @@
     NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py [--realval ../shared/realval] [--variant clean]
         [--shapes 8,11] [--options '{"screen_yaws": 4}'] [--checkpoint PATH] [--json OUT]
         [--keep runs/rv/clean]   # each shape's scan and registration, for scripts/plot_registrations.py
+    NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py --variant clean --from-kept runs/rv/a,runs/rv/b
+
+Two halves of the shapes can run side by side (``--shapes`` with ``--keep`` into one or two folders each),
+then ``--from-kept`` scores the union of the kept registrations exactly as one run would, without
+registering anything again (the scans are drawn again from the same seed for the ground truth).
 
 The scans are made exactly as ``score.py`` makes them (same seed, same order, its own ``make_scan``), and
 registered by ``register_scan`` with the given options. Every ordered pair is scored as ``score.py`` does
@@ -89,6 +94,7 @@ def main() -> int:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", default=None, help="write each shape's scan and registration to DIR/NAME.npz")
+    ap.add_argument("--from-kept", default=None, help="score the registrations kept in these folders (comma list)")
     a = ap.parse_args()
     realval = Path(a.realval)
     scorer = load_scorer(realval)
@@ -97,28 +103,35 @@ def main() -> int:
         keep = set(a.shapes.split(","))
     else:
         keep = set(names)
-    engine = load_engine(a.checkpoint)
+    kept = {}
+    for folder in (a.from_kept.split(",") if a.from_kept else []):
+        kept.update({p.stem: p for p in Path(folder).glob("*.npz") if p.stem in keep})
+    engine = None if a.from_kept else load_engine(a.checkpoint)
     options = json.loads(a.options)
-    tpl = engine.checkpoint.template.indices
     rng = np.random.default_rng(a.seed)
     shapes, rows = {}, []
     for k in names:
         z = np.load(realval / f"{k}.npz")
         v, f, gt = z["vertices"].astype(np.float64), z["faces"].astype(np.int64), z["smpl_matches"].astype(np.int64)
         pts, faces, idx = scorer.make_scan(v, f, a.variant, rng)
-        if k not in keep:
+        if k not in keep or (a.from_kept and k not in kept):
             continue
         pts = pts.astype(np.float32).astype(np.float64)  # score.py writes float32 PLY files
-        scan = Scan(points=pts, faces=faces, normals=None, file_type="ply")
-        t0 = time.perf_counter()
-        reg = register_scan(engine, scan, options)
-        dt = time.perf_counter() - t0
         orig_of_scan = np.full(len(pts), -1)
         orig_of_scan[: len(idx)] = idx
         scan_of_orig = np.full(len(v), -1)
         scan_of_orig[idx] = np.arange(len(idx))
-        shapes[k] = {"v": v, "gt": gt, "orig_of_scan": orig_of_scan, "scan_of_orig": scan_of_orig,
-                     "corr": stage_correspondences(reg, pts, tpl)}
+        shapes[k] = {"v": v, "gt": gt, "orig_of_scan": orig_of_scan, "scan_of_orig": scan_of_orig}
+        if a.from_kept:
+            z = np.load(kept[k])
+            shapes[k]["corr"] = {st: (z[f"{st}_s2t"], z[f"{st}_t2s"]) for st in STAGES}
+            rows.append(json.loads(str(z["row"])))
+            continue
+        scan = Scan(points=pts, faces=faces, normals=None, file_type="ply")
+        t0 = time.perf_counter()
+        reg = register_scan(engine, scan, options)
+        dt = time.perf_counter() - t0
+        shapes[k]["corr"] = stage_correspondences(reg, pts, engine.checkpoint.template.indices)
         s2t = reg.correspondences.scan_to_template
         near = cKDTree(reg.vertices).query(pts[: len(idx)])[0]
         row = {"shape": k, "seconds": round(dt, 1), "stage_seconds": reg.timings_s, "yaw": reg.metrics.get("yaw"),
@@ -133,10 +146,15 @@ def main() -> int:
             Path(a.keep).mkdir(parents=True, exist_ok=True)
             np.savez_compressed(Path(a.keep) / f"{k}.npz", scan=pts, vertices=reg.vertices,
                                 fitted=reg.fitted_vertices, template_points=reg.template_points,
-                                scan_to_template=s2t, metrics=json.dumps(reg.metrics, default=str))
+                                scan_to_template=s2t, metrics=json.dumps(reg.metrics, default=str),
+                                row=json.dumps(row, default=str), checkpoint_id=engine.checkpoint_id,
+                                **{f"{st}_{d}": c for st, pair in shapes[k]["corr"].items()
+                                   for d, c in zip(("s2t", "t2s"), pair)})
         print(json.dumps(row), flush=True)
     ks = list(shapes)
-    summary = {"variant": a.variant, "shapes": len(ks), "checkpoint_id": engine.checkpoint_id,
+    checkpoint_id = (str(np.load(next(iter(kept.values())))["checkpoint_id"]) if a.from_kept
+                     else engine.checkpoint_id)
+    summary = {"variant": a.variant, "shapes": len(ks), "checkpoint_id": checkpoint_id,
                "options": options, "seconds_per_scan_median": float(np.median([r["seconds"] for r in rows])),
                "stage_seconds_median": {st: float(np.median([r["stage_seconds"].get(st, 0.0) for r in rows]))
                                         for st in rows[0]["stage_seconds"]}}
