@@ -125,7 +125,8 @@ class RegistrationOptions:
     descent_steps: int = 30
     start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
     screen_yaws: int = 8  # yaws the scan is turned to before the network; the most consistent one is kept
-    fit_hypotheses: int = 1
+    fit_hypotheses: int = 2  # the best-screened yaws estimated, fitted and refined; the best-lying body wins
+    hypothesis_margin: float = 0.01  # ... by more than this share of the surface distance, else the better-screened
     max_refine_points: int = 6000
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
     chamfer_iters: int = 150
@@ -529,13 +530,14 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     and (``opts.limb_search``) from the fit with its limbs turned by ``search_limbs``, run the coarse
     Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``); in each family of starts
     the one whose body then lies best on the scan (label-free surface distance) gets the full refinement,
-    and the final surface distance picks among them. The best estimate wins the same way; for a single view
-    seen along ``view_axis`` (3,), its score also counts the body's overshoot of the view's silhouette.
+    and the final surface distance picks among them. The best estimate wins the same way, by a margin
+    (``preferred_hypothesis``); for a single view seen along ``view_axis`` (3,), its score also counts the
+    body's overshoot of the view's silhouette.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
     elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
     coarse part-constrained pass per start."""
-    best, scores = None, []
+    outcomes, scores = [], []
     for est in estimates:
         template_metric = norm.normalized_to_metres(est.points)
         t0 = time.perf_counter()
@@ -595,14 +597,27 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         score, coverage = judged.score, judged.coverage
         if judged.overshoot is not None:
             ref_info["silhouette_overshoot_m"] = round(judged.overshoot, 5)
-        if best is None or score < best[0]:
-            best = (score, FitOutcome(fitted, params, displacements, template_metric,
-                                      {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
-                                       "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
-                                      score, coverage))
+        outcomes.append(FitOutcome(fitted, params, displacements, template_metric,
+                                   {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
+                                    "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
+                                   score, coverage))
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
-    best[1].info["hypotheses"] = scores
-    return best[1]
+    best = outcomes[preferred_hypothesis([o.surface_distance for o in outcomes], opts.hypothesis_margin)]
+    best.info["hypotheses"] = scores
+    return best
+
+
+def preferred_hypothesis(scores: list[float], margin: float) -> int:
+    """Index of the hypothesis to keep, given each one's surface score (lower is better) in the order the
+    screening ranked them: a later one replaces the one kept only when it lies better by more than ``margin``
+    of the kept one's score. The score of one scan registered at other yaws varies by about 1% (realval 34
+    turned four ways: 13.3-13.6 mm mean distance), so a smaller gain is noise, and the screening's order is
+    the better guide (a near tie chose a wrong yaw on realval 37: 24.97 against 24.99 mm)."""
+    keep = 0
+    for i, score in enumerate(scores[1:], start=1):
+        if score < scores[keep] * (1.0 - margin):
+            keep = i
+    return keep
 
 
 def body_vertices(engine: Engine, params: BodyParams) -> np.ndarray:

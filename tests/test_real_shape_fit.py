@@ -9,7 +9,7 @@ import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
-                            orientation_matrix, register_scan, stage_fit_and_refine)
+                            orientation_matrix, preferred_hypothesis, register_scan, stage_fit_and_refine)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan
 
@@ -151,6 +151,16 @@ def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
     assert next_distinct_yaw(ranked, [np.pi, 0.0]) is None  # nothing left a quarter turn from both
     assert next_distinct_yaw(ranked, [np.pi], separation=np.pi / 8) == 1.25 * np.pi
     assert next_distinct_yaw([0.1], [2 * np.pi - 0.1], separation=0.5) is None  # distance wraps around
+
+
+def test_a_later_hypothesis_wins_only_by_more_than_the_margin():
+    # realval 37: the second-screened yaw lay 0.08% better and was wrong; 11 and 34: 5% better and right
+    assert preferred_hypothesis([0.02499, 0.02497], margin=0.01) == 0
+    assert preferred_hypothesis([0.02567, 0.02426], margin=0.01) == 1
+    assert preferred_hypothesis([0.02499, 0.02497], margin=0.0) == 1  # no margin: the lower score
+    assert preferred_hypothesis([0.030, 0.0299, 0.0280], margin=0.01) == 2  # against the kept one, in order
+    assert preferred_hypothesis([0.030, 0.0280, 0.0279], margin=0.01) == 1
+    assert preferred_hypothesis([0.05], margin=0.01) == 0
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
