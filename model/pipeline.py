@@ -727,10 +727,11 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     tried = [est.yaw for est in estimates]
     retries = []
 
-    def better_of(outcome: FitOutcome, est: TemplateEstimate) -> FitOutcome:
-        """Fit and refine one more orientation's estimate; the better surface wins."""
-        retry = stage_fit_and_refine(engine, [est], norm, work_metric, opts, timings, view_axis)
-        retries.append({"yaw": round(est.yaw, 3), **({} if est.tilt == "upright" else {"tilt": est.tilt}),
+    def better_of(outcome: FitOutcome, ests: list[TemplateEstimate]) -> FitOutcome:
+        """Fit and refine one more orientation's estimate (the best of ``ests``); the better surface wins."""
+        retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
+        yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
+        retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
                         "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
         return retry if retry.surface_distance < outcome.surface_distance else outcome
 
@@ -742,11 +743,11 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
             break
         progress("retry", 0.70)
         tried.append(yaw)
-        outcome = better_of(outcome, stage_estimate(engine, pts_norm, yaw, opts))
+        outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)])
     if outcome.coverage < opts.retry_coverage and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each), estimate and fit the best-ranked tilted orientations,
-        # and refine the one whose fitted body lies best on the scan.
+        # and refine the one whose fitted body lies best on the scan (and any within the margin of it).
         progress("retry", 0.80)
         t0 = time.perf_counter()
         tilted = sorted((r, y, t) for t in TILTS if t != "upright"
@@ -760,7 +761,10 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         timings["rank_tilted"] = round(time.perf_counter() - t0, 3)
         metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
                                         for score, est in ranked]
-        outcome = better_of(outcome, ranked[0][1])
+        # fitted bodies that lie within the margin of the best are a tie the fit cannot break (realval 32 with
+        # another field: the right tilt's fit 0.4% behind a wrong one): refine each, the refined surface decides
+        tied = [est for score, est in ranked if score <= ranked[0][0] * (1.0 + opts.hypothesis_margin)]
+        outcome = better_of(outcome, tied)
     if retries:
         metrics["retries"] = retries
     else:
