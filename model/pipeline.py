@@ -125,7 +125,9 @@ class RegistrationOptions:
     descent_steps: int = 30
     start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
     screen_yaws: int = 8  # yaws the scan is turned to before the network; the most consistent one is kept
-    fit_hypotheses: int = 2  # the best-screened yaws estimated, fitted and refined; the best-lying body wins
+    fit_hypotheses: int = 1  # the best-screened yaws estimated, fitted and refined; the best-lying body wins
+    # (2: realval clean 6.02 -> 5.88 cm, partial 12.66 -> 12.47, clutter 9.22 -> 9.98, at 1.9x the time a scan:
+    # 40.3 against 21.7 s on an idle 2-core machine, over the 30 s target, so an option, not the default)
     hypothesis_margin: float = 0.01  # ... by more than this share of the surface distance, else the better-screened
     max_refine_points: int = 6000
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
