@@ -158,11 +158,11 @@ def main() -> int:
                "options": options, "seconds_per_scan_median": float(np.median([r["seconds"] for r in rows])),
                "stage_seconds_median": {st: float(np.median([r["stage_seconds"].get(st, 0.0) for r in rows]))
                                         for st in rows[0]["stage_seconds"]}}
-    for stage in STAGES:
+    for stage in (STAGES if len(ks) > 1 else ()):  # one shape has no pairs (its registration is still kept)
         e = np.concatenate([pair_errors(shapes[x], shapes[y], stage) for x in ks for y in ks if x != y])
         summary[stage] = summarise(e)
     per_shape = {x: round(float(np.median([pair_errors(shapes[x], shapes[y], "refine").mean()
-                                           for y in ks if y != x])) * 100, 1) for x in ks}
+                                           for y in ks if y != x])) * 100, 1) for x in ks if len(ks) > 1}
     summary["refine_mean_cm_by_shape"] = per_shape
     if a.json:
         Path(a.json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
