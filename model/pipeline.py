@@ -125,10 +125,11 @@ class RegistrationOptions:
     descent_steps: int = 30
     start_yaws: tuple[float, ...] = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
     screen_yaws: int = 8  # yaws the scan is turned to before the network; the most consistent one is kept
-    fit_hypotheses: int = 1  # the best-screened yaws estimated, fitted and refined; the best-lying body wins
-    # (2: realval clean 6.02 -> 5.88 cm, partial 12.66 -> 12.47, clutter 9.22 -> 9.98, at 1.9x the time a scan:
-    # 40.3 against 21.7 s on an idle 2-core machine, over the 30 s target, so an option, not the default)
-    hypothesis_margin: float = 0.01  # ... by more than this share of the surface distance, else the better-screened
+    fit_hypotheses: int = 2  # the best-screened yaws estimated, fitted and given the coarse passes; the estimate
+    # whose coarse pass lies best on the scan is refined (stage_fit_and_refine)
+    hypothesis_margin: float = 0.01  # ... best by more than this share of the surface distance, else the better-screened
+    screen_tie: float | None = 0.03  # a later yaw is a hypothesis only if screened within this share of the best
+    # (None: always, up to fit_hypotheses): where the screening cannot tell them apart (screened_hypotheses)
     max_refine_points: int = 6000
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
     chamfer_iters: int = 150
@@ -314,6 +315,19 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
     return sorted((float(info["data"]), float(yaw)) for (_, info), yaw in zip(fits, turns))
 
 
+def screened_hypotheses(orients: list[tuple[float, float]], count: int, tie: float | None) -> list[float]:
+    """The yaws (radians) to estimate, fit and refine, from the screening's ``(residual, yaw)`` best first: the
+    best one, and up to ``count - 1`` more whose residual lies within ``tie`` (a share) of the best's (every
+    one, up to ``count``, when ``tie`` is None).
+
+    Where the screening cannot tell two yaws apart, which of them comes first is chance (realval clutter 34: a
+    few foot points taken with the floor swapped two yaws 2% apart), and only their fitted bodies can decide;
+    where it can, the second costs a scan's fit and refinement again for nothing."""
+    best = orients[0][0]
+    return [yaw for i, (residual, yaw) in enumerate(orients[:max(1, count)])
+            if i == 0 or tie is None or residual <= best * (1.0 + tie)]
+
+
 def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float = np.pi / 2) -> float | None:
     """The first of the ``ranked`` yaws (radians, best first) at least ``separation`` from every ``tried``
     one (on the circle), or None."""
@@ -401,27 +415,33 @@ def refinement_points(work_metric: np.ndarray, labels: np.ndarray | None, opts: 
     return torch.as_tensor(pts, dtype=torch.float32), labels
 
 
-def stage_part_refine(engine: Engine, starts: list[tuple[BodyParams, bool]], target: torch.Tensor,
-                      labels: np.ndarray | None, opts: RegistrationOptions) -> list[tuple[BodyParams, dict]]:
+def stage_part_refine(engine: Engine, starts: list[tuple[BodyParams, np.ndarray | None, bool]],
+                      target: torch.Tensor, opts: RegistrationOptions) -> list[tuple[BodyParams, dict]]:
     """Part-constrained Chamfer (``opts.part_refine_iters`` steps, kernel annealed over ``opts.part_sigma``)
-    from each of ``starts`` ``(params, use_labels)``, all in one batch (``refine_chamfer_batch``): it moves
-    limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
-    (``PartMatcher``). ``use_labels=False`` runs the same coarse pass with nearest neighbours anywhere (the
-    label-free restarts of ``stage_fit_and_refine``). A no-op (each start returned as it is, info ``{}``)
-    without labels or with refinement ``none``.
+    from each of ``starts`` ``(params, labels, use_labels)``, all in one batch (``refine_chamfer_batch``): it
+    moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
+    (``PartMatcher``). ``labels`` (M,) are the part labels of the ``target`` points by the start's own
+    estimate; ``use_labels=False`` runs the same coarse pass with nearest neighbours anywhere (the label-free
+    restarts of ``stage_fit_and_refine``). A start whose estimate gave no labels, and every start with
+    refinement ``none``, is returned as it is (info ``{}``).
 
     The hands' labels are not used here (``engine.trusted_segments``): a hand is smaller than two voxels of
     the network's grid, and on real people the field confidently labels chest points as hands (realval); the
     forearms place the arm and the hands follow it, then the plain Chamfer settles them."""
-    if labels is None or opts.part_refine_iters <= 0 or opts.refinement == "none" or not starts:
-        return [(params, {}) for params, _ in starts]
+    out = [(params, {}) for params, _, _ in starts]
+    run = [i for i, (_, labels, _) in enumerate(starts) if labels is not None]
+    if opts.part_refine_iters <= 0 or opts.refinement == "none" or not run:
+        return out
     trusted = engine.trusted_segments
-    part_labels = (np.where(np.isin(labels, trusted), labels, -1),
-                   np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1))
-    return refine_chamfer_batch(engine.body_model, [params for params, _ in starts], target.to(engine.device),
-                                KINDS[opts.kind], engine.prior, iters=opts.part_refine_iters,
-                                sigma=tuple(opts.part_sigma), vertex_stride=3, max_scan_points=3000,
-                                labels=[part_labels if use else (None, None) for _, use in starts])
+    vertex_parts = np.where(np.isin(engine.vertex_segments, trusted), engine.vertex_segments, -1)
+    done = refine_chamfer_batch(
+        engine.body_model, [starts[i][0] for i in run], target.to(engine.device), KINDS[opts.kind], engine.prior,
+        iters=opts.part_refine_iters, sigma=tuple(opts.part_sigma), vertex_stride=3, max_scan_points=3000,
+        labels=[(np.where(np.isin(starts[i][1], trusted), starts[i][1], -1), vertex_parts) if starts[i][2]
+                else (None, None) for i in run])
+    for i, result in zip(run, done):
+        out[i] = result
+    return out
 
 
 def stage_refine(engine: Engine, starts: list[BodyParams], target: torch.Tensor,
@@ -480,6 +500,7 @@ class FitOutcome:
     info: dict
     surface_distance: float = float("inf")  # how well the final body lies on the scan (``surface_fit``)
     coverage: float = 0.0  # share of the working points within 2 cm of the final body
+    others: list[tuple[float, str]] = field(default_factory=list)  # (yaw, tilt) of the estimates it won against
 
 
 # SMPL joints of the arms (collars to hands), 1-based: their rows in body_pose are (j - 1) * 3 ... + 3.
@@ -528,85 +549,99 @@ def starts_to_refine(tried: list[tuple], limb_margin: float = LIMB_MARGIN) -> li
 def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
                          work_metric: np.ndarray, opts: RegistrationOptions,
                          timings: dict[str, float], view_axis: np.ndarray | None = None) -> FitOutcome:
-    """Fit each template estimate; from the fit, (``opts.arm_restarts``) from the fit with its arms at rest,
-    and (``opts.limb_search``) from the fit with its limbs turned by ``search_limbs``, run the coarse
-    Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``); in each family of starts
-    the one whose body then lies best on the scan (label-free surface distance) gets the full refinement,
-    and the final surface distance picks among them. The best estimate wins the same way, by a margin
-    (``preferred_hypothesis``); for a single view seen along ``view_axis`` (3,), its score also counts the
-    body's overshoot of the view's silhouette.
+    """Fit each template estimate (one batch); from each fit, and (``opts.arm_restarts``) from it with its arms
+    at rest, run the coarse Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``; the
+    starts of every estimate in one batch). The estimate whose best coarse pass lies best on the scan goes on,
+    by a margin over the better-screened one (``preferred_hypothesis``); only it gets the rest:
+    (``opts.limb_search``) starts with its limbs turned by ``search_limbs``, then in each family of starts the
+    one whose body lies best on the scan (label-free surface distance) gets the full refinement, and the final
+    surface distance picks among them. For a single view seen along ``view_axis`` (3,), the final score also
+    counts the body's overshoot of the view's silhouette.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
     elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
-    coarse part-constrained pass per start."""
-    outcomes, scores = [], []
-    for est in estimates:
-        template_metric = norm.normalized_to_metres(est.points)
-        t0 = time.perf_counter()
-        fitted, fit_info = est.fit or stage_fit(engine, template_metric, est.weights)
-        t1 = time.perf_counter()
-        timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
-        target, labels = refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)
+    coarse part-constrained pass per start. Between orientations the coarse passes already tell (realval
+    clean, 8 scans with two: the better coarse pass was the better final body on all but near ties), so a
+    second orientation costs its NF-ICP, a place in the fit's batch and in the coarse pass's, not a refinement."""
+    t0 = time.perf_counter()
+    todo = [i for i, est in enumerate(estimates) if est.fit is None]
+    fits = dict(zip(todo, stage_fit_batch(engine, [norm.normalized_to_metres(estimates[i].points) for i in todo],
+                                          [estimates[i].weights for i in todo]) if todo else []))
+    fitted_all = [est.fit or fits[i] for i, est in enumerate(estimates)]
+    t1 = time.perf_counter()
+    timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
+    target, _ = refinement_points(work_metric, None, opts)
+    labels_all = [refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)[1]
+                  for est in estimates]
+    tried_all: list[list[tuple]] = [[] for _ in estimates]
+
+    def coarse(named: list[tuple[int, str, BodyParams, bool]]) -> None:
+        """The coarse pass from each (estimate, name, start, label-free) at once; each scored on the scan."""
+        done = stage_part_refine(engine, [(start, labels_all[e], not free) for e, _, start, free in named],
+                                 target, opts)
+        for (e, start_name, _, free), (params, info) in zip(named, done):
+            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
+            tried_all[e].append((score, start_name + ("_free" if free else ""), params, info))
+
+    named = []
+    for e, (fitted, _) in enumerate(fitted_all):
         starts = [("fit", fitted)] + ([(name, arms_restarted(fitted, a)) for name, a in ARM_STARTS.items()]
                                       if opts.arm_restarts else [])
-        tried = []
-
-        def coarse(named: list[tuple[str, BodyParams, bool]]) -> None:
-            """The coarse pass from each (name, start, label-free) at once; each scored on the scan."""
-            done = stage_part_refine(engine, [(start, not free) for _, start, free in named], target, labels, opts)
-            for (start_name, _, free), (params, info) in zip(named, done):
-                score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
-                tried.append((score, start_name + ("_free" if free else ""), params, info))
-
-        coarse([(start_name, start, free) for start_name, start in starts
-                for free in ((False, True) if opts.free_restarts and start_name != "fit" else (False,))])
-        search_record = {}
-        if opts.limb_search:
-            # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
-            # joint, so the torso under it must be where the scan's is, and the coarse passes place the torso
-            # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
-            # shape 10's kicked leg, found from the fit only)
-            bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
-            if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
-                bases.pop("coarse")
-            limb_starts = []
-            for base_name in (b for b in opts.limb_search_from if b in bases):
-                searched, search_info = search_limbs(engine.body_model, bases[base_name],
-                                                     target.to(engine.device), KINDS[opts.kind])
-                if search_info["moved"]:
-                    # placed by distances alone, so only the label-free pass (its part-constrained pass won that
-                    # family on 1 realval shape of 22)
-                    limb_starts.append((f"limb_search_{base_name}", searched, True))
-                search_record[base_name] = {"moved": search_info["moved"], "searched": search_info["searched"],
-                                            "before_m": round(search_info["before"], 5),
-                                            "after_m": round(search_info["after"], 5)}
-            coarse(limb_starts)
-        by_start = {t[1]: round(t[0], 5) for t in tried}
-        chosen = starts_to_refine(tried)
-        refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
-        mine = None  # (score, coverage, start name, params, displacements, refine info, vertices): this estimate's best
-        for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
-            ref_info["parts"] = part_info
-            verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
-            score, _ = surface_fit(verts, work_metric, opts.kind)
-            scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "start": start_name,
-                           "surface_distance_m": round(score, 5), "by_start": by_start, "limb_search": search_record})
-            if mine is None or score < mine[0]:
-                mine = (score, start_name, params, displacements, ref_info, verts)
-        _, start_name, params, displacements, ref_info, verts = mine
-        # one orientation against another: the silhouette overshoot counts here, not among the starts above
-        judged = body_score(verts, work_metric, opts.kind, view_axis)
-        score, coverage = judged.score, judged.coverage
-        if judged.overshoot is not None:
-            ref_info["silhouette_overshoot_m"] = round(judged.overshoot, 5)
-        outcomes.append(FitOutcome(fitted, params, displacements, template_metric,
-                                   {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name,
-                                    "fit": _json_safe(fit_info), "refine": _json_safe(ref_info)},
-                                   score, coverage))
-        timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
-    best = outcomes[preferred_hypothesis([o.surface_distance for o in outcomes], opts.hypothesis_margin)]
-    best.info["hypotheses"] = scores
-    return best
+        named += [(e, start_name, start, free) for start_name, start in starts
+                  for free in ((False, True) if opts.free_restarts and start_name != "fit" else (False,))]
+    coarse(named)
+    # each estimate's best coarse pass, judged as orientations are (the silhouette overshoot for a single view)
+    coarse_best = [body_score(body_vertices(engine, min(tried, key=lambda t: t[0])[2]), work_metric, opts.kind,
+                              view_axis).score if len(estimates) > 1 else min(t[0] for t in tried)
+                   for tried in tried_all]
+    e = preferred_hypothesis(coarse_best, opts.hypothesis_margin)
+    est, (fitted, fit_info), tried = estimates[e], fitted_all[e], tried_all[e]
+    search_record = {}
+    if opts.limb_search:
+        # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
+        # joint, so the torso under it must be where the scan's is, and the coarse passes place the torso
+        # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
+        # shape 10's kicked leg, found from the fit only)
+        bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
+        if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
+            bases.pop("coarse")
+        limb_starts = []
+        for base_name in (b for b in opts.limb_search_from if b in bases):
+            searched, search_info = search_limbs(engine.body_model, bases[base_name],
+                                                 target.to(engine.device), KINDS[opts.kind])
+            if search_info["moved"]:
+                # placed by distances alone, so only the label-free pass (its part-constrained pass won that
+                # family on 1 realval shape of 22)
+                limb_starts.append((e, f"limb_search_{base_name}", searched, True))
+            search_record[base_name] = {"moved": search_info["moved"], "searched": search_info["searched"],
+                                        "before_m": round(search_info["before"], 5),
+                                        "after_m": round(search_info["after"], 5)}
+        coarse(limb_starts)
+    by_start = {t[1]: round(t[0], 5) for t in tried}
+    chosen = starts_to_refine(tried)
+    refined = stage_refine(engine, [t[2] for t in chosen], target, opts)
+    scores = [{"yaw": round(x.yaw, 3), "tilt": x.tilt, "coarse_m": round(c, 5)}
+              for x, c in zip(estimates, coarse_best) if x is not est]
+    mine = None  # (score, start name, params, displacements, refine info, vertices): the best refined start
+    for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
+        ref_info["parts"] = part_info
+        verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
+        score, _ = surface_fit(verts, work_metric, opts.kind)
+        scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "coarse_m": round(coarse_best[e], 5),
+                       "start": start_name, "surface_distance_m": round(score, 5), "by_start": by_start,
+                       "limb_search": search_record})
+        if mine is None or score < mine[0]:
+            mine = (score, start_name, params, displacements, ref_info, verts)
+    _, start_name, params, displacements, ref_info, verts = mine
+    # one orientation against another: the silhouette overshoot counts here, not among the starts above
+    judged = body_score(verts, work_metric, opts.kind, view_axis)
+    if judged.overshoot is not None:
+        ref_info["silhouette_overshoot_m"] = round(judged.overshoot, 5)
+    timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
+    return FitOutcome(fitted, params, displacements, norm.normalized_to_metres(est.points),
+                      {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name, "fit": _json_safe(fit_info),
+                       "refine": _json_safe(ref_info), "hypotheses": scores},
+                      judged.score, judged.coverage, [(x.yaw, x.tilt) for x in estimates if x is not est])
 
 
 def preferred_hypothesis(scores: list[float], margin: float) -> int:
@@ -676,9 +711,10 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
             body_mask = body_mask & ~objects
             norm = person_normalization(scan, body_mask, opts)
             scan_metric = norm.to_metres_frame(scan.points)
-            # the person's orientation stands (what the object changed is a limb or two): one estimate, fit
-            # and refinement there, none of the first pass's screening and retries
-            found = (outcome.info["yaw"], outcome.info.get("tilt", "upright"))
+            # the person's orientation stands (what the object changed is a limb or two): an estimate, fit and
+            # refinement there, none of the first pass's screening and retries; and at the orientation the
+            # first pass weighed against it, if any (the object may be what told them apart)
+            found = [(outcome.info["yaw"], outcome.info.get("tilt", "upright"))] + outcome.others
             outcome, opts = register_person(engine, scan, body_mask, norm, asked, lambda name, frac, fn: fn(),
                                             {}, metrics, progress, orientation=found)
             timings["object_pass"] = round(time.perf_counter() - t0, 3)
@@ -701,14 +737,15 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
 
 def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Normalization,
                     opts: RegistrationOptions, timed: Callable, timings: dict, metrics: dict,
-                    progress: Progress, orientation: tuple[float, str] | None = None
+                    progress: Progress, orientation: list[tuple[float, str]] | None = None
                     ) -> tuple[FitOutcome, RegistrationOptions]:
     """The body fitted and refined to the scan's person points (``body_mask`` (N,), normalised by ``norm``):
     working points, scan kind, orientation screening, NF-ICP estimates, fit and refinement, and the retries
     of a poor fit (another yaw, then the scan laid on its side). Returns the outcome and the options with the
     scan kind resolved. ``timed(name, frac, fn)`` times a stage into ``timings``; ``metrics`` gets each
-    stage's figures. ``orientation`` (yaw, tilt): estimate at that orientation only, without screening or
-    retries (an orientation already found on the same person)."""
+    stage's figures. ``orientation`` [(yaw, tilt), ...]: estimate at those orientations only (the first
+    preferred, as the screening's best), without screening or retries (orientations already weighed on the
+    same person)."""
     pts_norm = timed("resample", 0.08, lambda: stage_working_points(
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
@@ -716,12 +753,13 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     kind, view_axis = timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics))
     opts = replace(opts, kind=kind)
     if orientation is not None:
-        est = timed("nficp", 0.30, lambda: stage_estimate(engine, pts_norm, orientation[0], opts, orientation[1]))
-        return stage_fit_and_refine(engine, [est], norm, work_metric, opts, timings, view_axis), opts
+        ests = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts, tilt)
+                                              for yaw, tilt in orientation])
+        return stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis), opts
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
-    estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts)
-                                               for _, yaw in orients[:max(1, opts.fit_hypotheses)]])
+    yaws = screened_hypotheses(orients, opts.fit_hypotheses, opts.screen_tie)
+    estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts) for yaw in yaws])
     metrics["nficp_loss_before"] = estimates[0].losses[0]
     metrics["nficp_loss_after"] = estimates[0].losses[-1]
     progress("fit", 0.40)
@@ -730,7 +768,8 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     retries = []
 
     def better_of(outcome: FitOutcome, ests: list[TemplateEstimate]) -> FitOutcome:
-        """Fit and refine one more orientation's estimate (the best of ``ests``); the better surface wins."""
+        """Fit and refine one more orientation's estimate (the best of ``ests`` after the coarse passes); the
+        better surface wins."""
         retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
         yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
@@ -764,7 +803,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
                                         for score, est in ranked]
         # fitted bodies that lie within the margin of the best are a tie the fit cannot break (realval 32 with
-        # another field: the right tilt's fit 0.4% behind a wrong one): refine each, the refined surface decides
+        # another field: the right tilt's fit 0.4% behind a wrong one): each gets the coarse passes, which decide
         tied = [est for score, est in ranked if score <= ranked[0][0] * (1.0 + opts.hypothesis_margin)]
         outcome = better_of(outcome, tied)
     if retries:

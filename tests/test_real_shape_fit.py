@@ -9,7 +9,8 @@ import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
-                            orientation_matrix, preferred_hypothesis, register_scan, stage_fit_and_refine)
+                            orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
+                            stage_fit_and_refine)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan
 
@@ -153,6 +154,31 @@ def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
     assert next_distinct_yaw([0.1], [2 * np.pi - 0.1], separation=0.5) is None  # distance wraps around
 
 
+def test_of_two_orientations_the_coarse_passes_pick_the_right_one_and_only_it_is_refined(engine):
+    # a scan whose screening ranked a wrong orientation first (realval clutter 34): the estimate at the right
+    # one comes second, and its coarse pass decides, before any full refinement
+    truth_params, body = _a_pose_body(engine)
+    scan = make_scan(body, ScanOptions(num_points=6000, noise=0.002), np.random.default_rng(6))
+    pts, norm = normalize(scan.points)
+    tpl = engine.checkpoint.template
+    right = norm.apply(body.vertices[tpl.indices])
+    centre = right.mean(0)
+    turn = orientation_matrix(np.pi / 2)
+    wrong = (right - centre) @ turn.T + centre  # the same points turned a quarter about the vertical
+    labels = np.argmin(np.linalg.norm(body.vertices[tpl.indices][None] - scan.points[:, None], axis=2), axis=1)
+    ests = [TemplateEstimate(points=p, weights=None, yaw=y, losses=[0.0], point_labels=labels,
+                             point_offsets=np.zeros(len(pts))) for p, y in ((wrong, 1.57), (right, 0.0))]
+    out = stage_fit_and_refine(engine, ests, norm, norm.normalized_to_metres(pts),
+                               RegistrationOptions(limb_search=False), {})
+    assert out.info["yaw"] == 0.0, out.info["hypotheses"]
+    refined = [h for h in out.info["hypotheses"] if "start" in h]
+    assert refined and all(h["yaw"] == 0.0 for h in refined)  # the other orientation got no full refinement
+    (other,) = [h for h in out.info["hypotheses"] if "start" not in h]
+    assert other["yaw"] == 1.57 and other["coarse_m"] > refined[0]["coarse_m"] * 1.01
+    err = np.linalg.norm(body_vertices(engine, out.params) - body.vertices, axis=1).mean()
+    assert err < 0.02, err
+
+
 def test_a_later_hypothesis_wins_only_by_more_than_the_margin():
     # realval 37: the second-screened yaw lay 0.08% better and was wrong; 11 and 34: 5% better and right
     assert preferred_hypothesis([0.02499, 0.02497], margin=0.01) == 0
@@ -161,6 +187,16 @@ def test_a_later_hypothesis_wins_only_by_more_than_the_margin():
     assert preferred_hypothesis([0.030, 0.0299, 0.0280], margin=0.01) == 2  # against the kept one, in order
     assert preferred_hypothesis([0.030, 0.0280, 0.0279], margin=0.01) == 1
     assert preferred_hypothesis([0.05], margin=0.01) == 0
+
+
+def test_a_second_yaw_is_a_hypothesis_only_where_the_screening_ties():
+    screened = [(0.03396, 3.93), (0.03470, 0.79), (0.03480, 5.50), (0.0400, 2.36)]  # best first, 2.2% then 2.5%
+    assert screened_hypotheses(screened, 2, tie=0.03) == [3.93, 0.79]
+    assert screened_hypotheses(screened, 2, tie=0.02) == [3.93]  # told apart: one hypothesis
+    assert screened_hypotheses(screened, 3, tie=0.03) == [3.93, 0.79, 5.50]
+    assert screened_hypotheses(screened, 2, tie=None) == [3.93, 0.79]  # no tie rule: the count alone
+    assert screened_hypotheses(screened, 1, tie=0.5) == [3.93]
+    assert screened_hypotheses(screened[:1], 2, tie=0.03) == [3.93]
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
