@@ -758,7 +758,9 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         return stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis), opts
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
-    yaws = screened_hypotheses(orients, opts.fit_hypotheses, opts.screen_tie)
+    # not for a single view: there the coarse passes fit scan-to-model and cover the seen side from either yaw
+    # (realval partial, both yaws where they tie: 12.66 -> 13.27 cm, every tied scan but one the same or worse)
+    yaws = screened_hypotheses(orients, 1 if kind == "partial" else opts.fit_hypotheses, opts.screen_tie)
     estimates = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts) for yaw in yaws])
     metrics["nficp_loss_before"] = estimates[0].losses[0]
     metrics["nficp_loss_after"] = estimates[0].losses[-1]
