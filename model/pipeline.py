@@ -316,7 +316,7 @@ def stage_orient(engine: Engine, points: np.ndarray, norm: Normalization,
 
 
 def screened_hypotheses(orients: list[tuple[float, float]], count: int, tie: float | None) -> list[float]:
-    """The yaws (radians) to estimate, fit and refine, from the screening's ``(residual, yaw)`` best first: the
+    """The yaws (radians) to estimate, fit and coarse-pass, from the screening's ``(residual, yaw)`` best first: the
     best one, and up to ``count - 1`` more whose residual lies within ``tie`` (a share) of the best's (every
     one, up to ``count``, when ``tie`` is None).
 
@@ -354,17 +354,11 @@ def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: Registr
     return TemplateEstimate(best.points @ rot, None, yaw, refined.losses, tilt=tilt)
 
 
-def stage_fit(engine: Engine, points_metric: np.ndarray,
-              weights: np.ndarray | None = None) -> tuple[BodyParams, dict]:
-    """The body fitted to the (690, 3) metric template points, each weighted by ``weights`` (690,) or alike."""
-    return stage_fit_batch(engine, [points_metric], [weights])[0]
-
-
 def stage_fit_batch(engine: Engine, points_metric: list[np.ndarray],
                     weights: list[np.ndarray | None]) -> list[tuple[BodyParams, dict]]:
-    """``stage_fit`` of several (690, 3) targets at once (``fit_to_points_batch``: the same fits as one by one up
-    to float summation order, at about one fit's per-step overhead); a target without weights weighs its points
-    alike."""
+    """The body fitted to each of several (690, 3) metric template-point targets, each point weighted by its
+    ``weights`` (690,), at once (``fit_to_points_batch``: the same fits as one by one up to float summation
+    order, at about one fit's per-step overhead); a target without weights weighs its points alike."""
     pts = torch.as_tensor(np.stack(points_metric), dtype=torch.float32, device=engine.device)
     w = None
     if any(x is not None for x in weights):
