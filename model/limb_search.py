@@ -50,6 +50,24 @@ LIMBS = (
     Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18]), ARM_BENDS),
 )
 TWISTS = (0.0, np.pi / 2, np.pi, -np.pi / 2)  # about the bone, for the candidates aimed at the scan
+# SMPL joints of the legs, (left, right): hips, knees, ankles, feet.
+LEG_PAIRS = ((1, 2), (4, 5), (7, 8), (10, 11))
+
+
+def legs_exchanged(body_pose: torch.Tensor) -> torch.Tensor:
+    """(B, 69) -> (B, 69): each leg takes the other's joint rotations mirrored across the pelvis's sagittal
+    plane (axis-angle (x, y, z) -> (x, -y, -z); SMPL's rest joint frames are mirror-symmetric).
+
+    Legs spread in one plane (a leap, a stride, a lunge) show a scan nearly the same shape whichever leg is
+    forward: only the crotch tells, so a search that places one leg at a time (``search_limbs``) can put each
+    on the other's points (realval 32, a leap: 19.8 cm per shape, 4.5 with its legs exchanged). Legs held
+    symmetrically are unchanged by this."""
+    src = body_pose.reshape(len(body_pose), 23, 3)
+    pose = src.clone()
+    sign = torch.tensor([1.0, -1.0, -1.0], dtype=pose.dtype, device=pose.device)
+    for left, right in LEG_PAIRS:
+        pose[:, left - 1], pose[:, right - 1] = src[:, right - 1] * sign, src[:, left - 1] * sign
+    return pose.reshape(len(body_pose), 69)
 
 
 def _aim(d0: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
 from model.synthetic import yaw_matrix
-from model.limb_search import search_limbs
+from model.limb_search import legs_exchanged, search_limbs
 from model.template import vertex_segments
 from model.views import silhouette_overshoot, single_view
 from model.runtime import apply_thread_cap, resolve_device
@@ -146,6 +146,8 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    polish_rounds: int = 2  # more refinement rounds for the body chosen, and for it with its legs exchanged
+    # (``stage_polish``; 0: none); not with refinement "none"
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
     # the registered body leaves unexplained (``model.clutter.solid_pieces``) and register again
 
@@ -416,14 +418,14 @@ def stage_part_refine(engine: Engine, starts: list[tuple[BodyParams, np.ndarray 
     moves limbs the fit left in the wrong place onto the scan's own limbs, which plain Chamfer cannot
     (``PartMatcher``). ``labels`` (M,) are the part labels of the ``target`` points by the start's own
     estimate; ``use_labels=False`` runs the same coarse pass with nearest neighbours anywhere (the label-free
-    restarts of ``stage_fit_and_refine``). A start whose estimate gave no labels, and every start with
-    refinement ``none``, is returned as it is (info ``{}``).
+    restarts of ``stage_fit_and_refine``; ``labels`` may then be None). A start that would use labels its
+    estimate did not give, and every start with refinement ``none``, is returned as it is (info ``{}``).
 
     The hands' labels are not used here (``engine.trusted_segments``): a hand is smaller than two voxels of
     the network's grid, and on real people the field confidently labels chest points as hands (realval); the
     forearms place the arm and the hands follow it, then the plain Chamfer settles them."""
     out = [(params, {}) for params, _, _ in starts]
-    run = [i for i, (_, labels, _) in enumerate(starts) if labels is not None]
+    run = [i for i, (_, labels, use_labels) in enumerate(starts) if labels is not None or not use_labels]
     if opts.part_refine_iters <= 0 or opts.refinement == "none" or not run:
         return out
     trusted = engine.trusted_segments
@@ -638,6 +640,57 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                       judged.score, judged.coverage, [(x.yaw, x.tilt) for x in estimates if x is not est])
 
 
+# Legs exchanged (``legs_exchanged``) that move no vertex farther than this (m) are the same legs: held
+# symmetrically (standing), so not polished a second time.
+LEGS_DISTINCT = 0.05
+
+
+def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, opts: RegistrationOptions,
+                 view_axis: np.ndarray | None = None) -> FitOutcome:
+    """More refinement rounds (``opts.polish_rounds``) for the body ``outcome`` settled on, against the scan's
+    working points ``work_metric`` (M, 3): each the label-free coarse pass and the full refinement again, from
+    it and, where that is another body, from it with its legs exchanged (``legs_exchanged``), the two in one
+    batch in the first round; the better-lying of them then (``body_score``, as orientations are compared)
+    goes on alone, and replaces the outcome if it lies better than the outcome did.
+
+    Each round's kernels anneal to 3 cm (coarse) and 1.5 cm (full), after which scan parts farther from the
+    body stop pulling; annealing again from wide pulls them in. From the session-23 registrations of realval
+    clean: one more round 5.93 -> 5.27 cm mean (3.82 -> 3.25 median), two 5.03 / 3.04, every shape better.
+    Which leg is which is nearly invisible in the scan where the legs are spread in one plane, and the limb
+    search places one leg at a time: the two bodies, given the same rounds, are told apart by their surfaces
+    where nothing earlier tells (realval 32, a leap: 19.8 -> 4.5 cm per shape)."""
+    if opts.polish_rounds <= 0 or opts.refinement == "none":
+        return outcome
+    target, _ = refinement_points(work_metric, None, opts)
+    starts = [outcome.params.detach()]
+    exchanged = outcome.params.detach()
+    exchanged.body_pose = legs_exchanged(exchanged.body_pose)
+    spread = float(np.linalg.norm(body_vertices(engine, exchanged) - body_vertices(engine, outcome.params),
+                                  axis=1).max())
+    if spread > LEGS_DISTINCT:
+        starts.append(exchanged)
+    record = {"before_m": round(outcome.surface_distance, 5), "legs_spread_m": round(spread, 4)}
+    for r in range(opts.polish_rounds):
+        coarse = stage_part_refine(engine, [(start, None, False) for start in starts], target, opts)
+        # per-vertex detail (refinement "detail") once, on the last round's body
+        last = opts if r == opts.polish_rounds - 1 else replace(opts, refinement="chamfer")
+        refined = stage_refine(engine, [params for params, _ in coarse], target, last)
+        judged = [body_score(body_vertices(engine, params) + (0 if displacements is None else displacements),
+                             work_metric, opts.kind, view_axis) for params, displacements, _ in refined]
+        k = int(np.argmin([j.score for j in judged]))
+        if r == 0:  # the legs decided after the first round; the later rounds refine the winner alone
+            record.update(legs_exchanged=k == 1, first_round_m=[round(j.score, 5) for j in judged])
+        refined, judged = [refined[k]], [judged[k]]
+        starts = [refined[0][0]]
+    record["after_m"] = round(judged[0].score, 5)
+    info = {**outcome.info, "polish": record}
+    if judged[0].score >= outcome.surface_distance:
+        return replace(outcome, info={**info, "polish": {**record, "kept": False}})
+    params, displacements, _ = refined[0]
+    return replace(outcome, params=params, displacements=displacements, surface_distance=judged[0].score,
+                   coverage=judged[0].coverage, info=info)
+
+
 def preferred_hypothesis(scores: list[float], margin: float) -> int:
     """Index of the hypothesis to keep, given each one's surface score (lower is better) in the order the
     screening ranked them: a later one replaces the one kept only when it lies better by more than ``margin``
@@ -749,7 +802,8 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     if orientation is not None:
         ests = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts, tilt)
                                               for yaw, tilt in orientation])
-        return stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis), opts
+        outcome = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
+        return stage_polish(engine, outcome, work_metric, opts, view_axis), opts
     orients = timed("orient", 0.10, lambda: stage_orient(engine, pts_norm, norm, opts))
     metrics["orient_residual_by_yaw_m"] = {round(y, 3): round(r, 5) for r, y in orients}
     # not for a single view: there the coarse passes fit scan-to-model and cover the seen side from either yaw
@@ -806,6 +860,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         metrics["retries"] = retries
     else:
         metrics.pop("retries", None)  # a first pass's, when this is the second
+    outcome = timed("polish", 0.84, lambda: stage_polish(engine, outcome, work_metric, opts, view_axis))
     return outcome, opts
 
 
