@@ -60,7 +60,7 @@ def legs_exchanged(body_pose: torch.Tensor) -> torch.Tensor:
 
     Legs spread in one plane (a leap, a stride, a lunge) show a scan nearly the same shape whichever leg is
     forward: only the crotch tells, so a search that places one leg at a time (``search_limbs``) can put each
-    on the other's points (realval 32, a leap: 19.8 cm per shape, 4.5 with its legs exchanged). Legs held
+    on the other's points (realval 32, a leap: 19.8 cm per shape, 3.9 with its legs exchanged). Legs held
     symmetrically are unchanged by this."""
     src = body_pose.reshape(len(body_pose), 23, 3)
     pose = src.clone()

@@ -658,7 +658,8 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
     clean: one more round 5.93 -> 5.27 cm mean (3.82 -> 3.25 median), two 5.03 / 3.04, every shape better.
     Which leg is which is nearly invisible in the scan where the legs are spread in one plane, and the limb
     search places one leg at a time: the two bodies, given the same rounds, are told apart by their surfaces
-    where nothing earlier tells (realval 32, a leap: 19.8 -> 4.5 cm per shape)."""
+    where nothing earlier tells (realval 32, a leap: 19.8 -> 3.9 cm per shape). Both: realval clean 5.93 / 3.82
+    -> 3.90 / 2.98 cm."""
     if opts.polish_rounds <= 0 or opts.refinement == "none":
         return outcome
     target, _ = refinement_points(work_metric, None, opts)
