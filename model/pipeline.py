@@ -621,7 +621,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     mine = None  # (score, start name, params, displacements, refine info, vertices): the best refined start
     for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
         ref_info["parts"] = part_info
-        verts = body_vertices(engine, params) + (0 if displacements is None else displacements)
+        verts = registered_vertices(engine, params, displacements)
         score, _ = surface_fit(verts, work_metric, opts.kind)
         scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "coarse_m": round(coarse_best[e], 5),
                        "start": start_name, "surface_distance_m": round(score, 5), "by_start": by_start,
@@ -676,8 +676,8 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         # per-vertex detail (refinement "detail") once, on the last round's body
         last = opts if r == opts.polish_rounds - 1 else replace(opts, refinement="chamfer")
         refined = stage_refine(engine, [params for params, _ in coarse], target, last)
-        judged = [body_score(body_vertices(engine, params) + (0 if displacements is None else displacements),
-                             work_metric, opts.kind, view_axis) for params, displacements, _ in refined]
+        judged = [body_score(registered_vertices(engine, params, displacements), work_metric, opts.kind, view_axis)
+                  for params, displacements, _ in refined]
         k = int(np.argmin([j.score for j in judged]))
         if r == 0:  # the legs decided after the first round; the later rounds refine the winner alone
             record.update(legs_exchanged=k == 1, first_round_m=[round(j.score, 5) for j in judged])
@@ -709,6 +709,12 @@ def body_vertices(engine: Engine, params: BodyParams) -> np.ndarray:
     with torch.no_grad():
         out = engine.body_model(params.betas, params.body_pose, params.global_orient, params.transl, params.scale)
     return out.vertices[0].cpu().numpy().astype(np.float64)
+
+
+def registered_vertices(engine: Engine, params: BodyParams, displacements: np.ndarray | None) -> np.ndarray:
+    """(V, 3) metric vertices of the body ``params`` plus its per-vertex ``displacements`` (V, 3), if any."""
+    verts = body_vertices(engine, params)
+    return verts if displacements is None else verts + displacements
 
 
 def _json_safe(d: dict) -> dict:
@@ -768,9 +774,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
             timings["object_pass"] = round(time.perf_counter() - t0, 3)
     metrics.update(outcome.info)
     params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
-    verts_metric = body_vertices(engine, params)
-    if displacements is not None:
-        verts_metric = verts_metric + displacements
+    verts_metric = registered_vertices(engine, params, displacements)
     corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric,
                                                                         known_clutter=~body_mask))
     metrics["clutter_fraction"] = float((corr.scan_to_template < 0).mean())
