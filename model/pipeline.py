@@ -32,8 +32,8 @@ from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, 
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
-from model.synthetic import yaw_matrix
 from model.limb_search import legs_exchanged, search_limbs
+from model.orientation import TILTS, orientation_matrix
 from model.template import vertex_segments
 from model.views import silhouette_overshoot, single_view
 from model.runtime import apply_thread_cap, resolve_device
@@ -44,24 +44,6 @@ HAND_JOINTS = (20, 21, 22, 23)  # SMPL wrists and hands
 # The Chamfer direction of each scan kind. register_scan resolves "auto" first (stage_scan_kind); a stage
 # run on its own with "auto" treats the scan as full.
 KINDS = {"auto": "both", "full": "both", "partial": "scan_to_model", "cluttered": "model_to_scan"}
-# Turns applied to the normalised scan (Y up) before the yaw, for bodies that are not upright: each maps the
-# named axis of the scan onto +Y, so a person lying, leaping or diving with the head along that axis reaches
-# the network head up. "upright" is the identity.
-TILTS = {
-    "upright": np.eye(3),
-    "x_up": np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),  # 90 deg about Z
-    "minus_x_up": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),  # -90 deg about Z
-    "z_up": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),  # -90 deg about X
-    "minus_z_up": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),  # 90 deg about X
-}
-
-
-def orientation_matrix(yaw: float, tilt: str = "upright") -> np.ndarray:
-    """(3, 3) the turn a scan's normalised points get before the network (``points @ R.T``): the tilt, then
-    the yaw about +Y."""
-    return yaw_matrix(yaw) @ TILTS[tilt]
-
-
 @dataclass
 class Engine:
     """What a worker loads once: the body model, the checkpoint, the pose prior, on one device."""
@@ -133,13 +115,15 @@ class RegistrationOptions:
     max_refine_points: int = 6000
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
     chamfer_iters: int = 150
+    refine_vertex_stride: int = 2  # every n-th body surface vertex in the full refinement's Chamfer terms: 2 halves
+    # its time (6,700 of the 13,350 still outnumber the 6,000 scan points it fits; realval clean 3.90 / 2.98 cm either way)
     part_refine_iters: int = 100  # part-constrained Chamfer steps before the plain one (0: off)
     part_sigma: tuple[float, float] = (0.1, 0.03)
     label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
     free_restarts: bool = True  # each arm restart also gets the coarse pass without part labels
     limb_search: bool = True  # also start from the fit with each limb turned to where the scan has it
-    limb_search_from: tuple[str, ...] = ("fit", "coarse")  # the fit; the coarse pass lying best on the scan
+    limb_search_from: tuple[str, ...] = ("coarse",)  # the coarse pass lying best on the scan; "fit": the fit too
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
@@ -449,7 +433,8 @@ def stage_refine(engine: Engine, starts: list[BodyParams], target: torch.Tensor,
     target = target.to(engine.device)
     out = []
     for params, info in refine_chamfer_batch(engine.body_model, starts, target, KINDS[opts.kind], engine.prior,
-                                             iters=opts.chamfer_iters, sigma=tuple(opts.chamfer_sigma)):
+                                             iters=opts.chamfer_iters, sigma=tuple(opts.chamfer_sigma),
+                                             vertex_stride=opts.refine_vertex_stride):
         displacements = None
         if opts.refinement == "detail":
             displacements = refine_detail(engine.body_model, params, target).detach().cpu().numpy()
@@ -594,15 +579,17 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     est, (fitted, fit_info), tried = estimates[e], fitted_all[e], tried_all[e]
     search_record = {}
     if opts.limb_search:
-        # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
-        # joint, so the torso under it must be where the scan's is, and the coarse passes place the torso
-        # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
-        # shape 10's kicked leg, found from the fit only)
+        # from the coarse pass that lies best on the scan: a limb is placed from its root joint, so the torso
+        # under it must be where the scan's is, and the coarse passes place the torso better than the fit (an
+        # arm raised straight up). "fit" in limb_search_from searches from the fit too: the coarse passes can
+        # cover a limb's scan with the torso (realval 10's kicked leg, session 14), but with the polish the
+        # fit's search changed no realval clean registration (session 25: 3.90 / 2.98 cm either way, ~3 s a scan)
         bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
+        names = [b for b in dict.fromkeys(opts.limb_search_from) if b in bases]
         if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
-            bases.pop("coarse")
+            names = names[:1]
         limb_starts = []
-        for base_name in (b for b in opts.limb_search_from if b in bases):
+        for base_name in names:
             searched, search_info = search_limbs(engine.body_model, bases[base_name],
                                                  target.to(engine.device), KINDS[opts.kind])
             if search_info["moved"]:
@@ -679,7 +666,8 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         judged = [body_score(registered_vertices(engine, params, displacements), work_metric, opts.kind, view_axis)
                   for params, displacements, _ in refined]
         k = int(np.argmin([j.score for j in judged]))
-        if r == 0:  # the legs decided after the first round; the later rounds refine the winner alone
+        if r == 0:  # the legs decided after the first round (the coarse pass alone cannot tell: realval 32, session
+            # 25: the exchanged legs' coarse pass 13% behind, their refinement 1% ahead); later rounds refine the winner
             record.update(legs_exchanged=k == 1, first_round_m=[round(j.score, 5) for j in judged])
         refined, judged = [refined[k]], [judged[k]]
         starts = [refined[0][0]]

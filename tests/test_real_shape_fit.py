@@ -200,9 +200,11 @@ def test_a_second_yaw_is_a_hypothesis_only_where_the_screening_ties():
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
+    from model.orientation import TILT_AXES
+
     axes = {"upright": [0, 1, 0], "x_up": [1, 0, 0], "minus_x_up": [-1, 0, 0], "z_up": [0, 0, 1],
             "minus_z_up": [0, 0, -1]}
-    assert set(axes) == set(TILTS)
+    assert set(axes) == set(TILTS) == set(TILT_AXES)
     for name, axis in axes.items():
         rot = orientation_matrix(0.0, name)
         np.testing.assert_allclose(rot @ np.array(axis, float), [0, 1, 0], atol=1e-12, err_msg=name)
@@ -211,6 +213,8 @@ def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
     # the yaw comes after the tilt: it turns about the scan's new up axis and leaves it up
     rot = orientation_matrix(0.7, "z_up")
     np.testing.assert_allclose(rot @ np.array([0, 0, 1.0]), [0, 1, 0], atol=1e-12)
+    # the smallest such turn: the horizontal axis across the one stood up stays where it was
+    np.testing.assert_allclose(orientation_matrix(0.0, "x_up") @ np.array([0, 0, 1.0]), [0, 0, 1], atol=1e-12)
 
 
 def _lying_body(engine) -> tuple[np.ndarray, np.ndarray]:
