@@ -123,7 +123,7 @@ class RegistrationOptions:
     arm_restarts: bool = True  # also refine from the fit with its arms at rest; the scan picks
     free_restarts: bool = True  # each arm restart also gets the coarse pass without part labels
     limb_search: bool = True  # also start from the fit with each limb turned to where the scan has it
-    limb_search_from: tuple[str, ...] = ("coarse",)  # the coarse pass lying best on the scan; "fit": the fit too
+    limb_search_from: tuple[str, ...] = ("fit", "coarse")  # the fit; the coarse pass lying best on the scan
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
@@ -579,11 +579,12 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     est, (fitted, fit_info), tried = estimates[e], fitted_all[e], tried_all[e]
     search_record = {}
     if opts.limb_search:
-        # from the coarse pass that lies best on the scan: a limb is placed from its root joint, so the torso
-        # under it must be where the scan's is, and the coarse passes place the torso better than the fit (an
-        # arm raised straight up). "fit" in limb_search_from searches from the fit too: the coarse passes can
-        # cover a limb's scan with the torso (realval 10's kicked leg, session 14), but with the polish the
-        # fit's search changed no realval clean registration (session 25: 3.90 / 2.98 cm either way, ~3 s a scan)
+        # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
+        # joint, so the torso under it must be where the scan's is, and the coarse passes place the torso
+        # better (an arm raised straight up) but can also cover a limb's scan with the torso (realval
+        # shape 10's kicked leg, found from the fit only). With the polish after it, the fit's search changed
+        # no realval clean registration (session 25, 3.89 / 2.98 cm without it, ~3 s a scan less), but
+        # without it the leap among clutter (32) lost its tilted registration (29.3 -> 63.7 cm): kept
         bases = {"fit": fitted, "coarse": min(tried, key=lambda t: t[0])[2]}
         names = [b for b in dict.fromkeys(opts.limb_search_from) if b in bases]
         if bases["coarse"] is fitted:  # no coarse pass moved it (refinement "none"): one search is enough
