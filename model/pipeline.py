@@ -115,8 +115,9 @@ class RegistrationOptions:
     max_refine_points: int = 6000
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
     chamfer_iters: int = 150
-    refine_vertex_stride: int = 2  # every n-th body surface vertex in the full refinement's Chamfer terms: 2 halves
-    # its time (6,700 of the 13,350 still outnumber the 6,000 scan points it fits; realval clean 3.90 / 2.98 cm either way)
+    refine_vertex_stride: int = 2  # every n-th body surface vertex in the full refinements' Chamfer terms, but for
+    # the polish's last round (every vertex): 2 halves their time (6,700 of the 13,350 still outnumber the 6,000
+    # scan points they fit)
     part_refine_iters: int = 100  # part-constrained Chamfer steps before the plain one (0: off)
     part_sigma: tuple[float, float] = (0.1, 0.03)
     label_max_offset: float = 0.03  # normalised units (~5 cm on an adult): surer labels than this are used
@@ -661,8 +662,10 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
     record = {"before_m": round(outcome.surface_distance, 5), "legs_spread_m": round(spread, 4)}
     for r in range(opts.polish_rounds):
         coarse = stage_part_refine(engine, [(start, None, False) for start in starts], target, opts)
-        # per-vertex detail (refinement "detail") once, on the last round's body
-        last = opts if r == opts.polish_rounds - 1 else replace(opts, refinement="chamfer")
+        # the last round over every surface vertex (the earlier ones over every refine_vertex_stride-th), and
+        # per-vertex detail (refinement "detail") once, on its body
+        last = (replace(opts, refine_vertex_stride=1) if r == opts.polish_rounds - 1
+                else replace(opts, refinement="chamfer"))
         refined = stage_refine(engine, [params for params, _ in coarse], target, last)
         judged = [body_score(registered_vertices(engine, params, displacements), work_metric, opts.kind, view_axis)
                   for params, displacements, _ in refined]
