@@ -13,7 +13,7 @@ inputs (CPU or CUDA); the body model's arrays are copied there as needed. Stages
                        8 yaws); ``fit_to_points`` is its B = 1 case.
 ``refine_chamfer``     robust (Geman-McClure) Chamfer between the model's surface vertices and the scan, in both
                        directions, scan-to-model only (partial scans) or model-to-scan only (clutter), with the
-                       same prior and shape regulariser; nearest neighbours by cKDTree on detached points (or
+                       same prior and shape regulariser; nearest neighbours by a k-d tree (``model.nearest``) on detached points (or
                        chunked ``cdist`` on CUDA), recomputed every few iterations.
 ``refine_detail``      SMPL+D: free per-vertex displacements on the posed mesh fitted to the scan in both
                        directions, regularised by a mesh Laplacian (uniform or cotangent) of the displacements.
@@ -33,11 +33,11 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from smplx.lbs import batch_rigid_transform, batch_rodrigues
 
 from model.body_model import NUM_BODY_POSE, BodyModel
+from model.nearest import PointTree
 from model.pose_prior import PosePrior
 from model.template import main_component
 
@@ -206,18 +206,18 @@ def _geman_mcclure(sq_dist: torch.Tensor, sigma: float) -> torch.Tensor:
     return s2 * sq_dist / (sq_dist + s2)
 
 
-def _nearest(query: torch.Tensor, ref: torch.Tensor, tree: cKDTree | None = None,
+def _nearest(query: torch.Tensor, ref: torch.Tensor, tree: PointTree | None = None,
              chunk: int = 4096) -> torch.Tensor:
     """(Q,) index of the nearest row of ref (R, 3) for each row of query (Q, 3), on query's device (no grad).
 
-    CPU: cKDTree (``tree`` may be a prebuilt tree of ``ref``); CUDA: chunked ``torch.cdist``.
+    CPU: a k-d tree (``PointTree``; ``tree`` may be a prebuilt one of ``ref``); CUDA: chunked ``torch.cdist``.
     """
     q = query.detach()
     if q.is_cuda:
         return _nearest_cdist(q, ref.detach(), chunk)
-    if tree is None:  # built anew for every query: an unbalanced tree builds twice as fast, same answers
-        tree = cKDTree(ref.detach().cpu().numpy(), leafsize=32, balanced_tree=False, compact_nodes=False)
-    _, idx = tree.query(q.cpu().numpy(), k=1)
+    if tree is None:
+        tree = PointTree(ref.detach().cpu().numpy())
+    _, idx = tree.query(q.cpu().numpy())
     return torch.as_tensor(idx, dtype=torch.long, device=query.device)
 
 
@@ -653,7 +653,7 @@ class PartMatcher:
         self.parts = np.unique(self.vertex_labels[self.vertex_labels >= 0])
         self.vertex_members = {k: np.flatnonzero(self.vertex_labels == k) for k in self.parts}
         self.scan_members = {k: np.flatnonzero(self.scan_labels == k) for k in self.parts}
-        self.scan_trees = {k: cKDTree(self.scan[m]) for k, m in self.scan_members.items() if len(m) > 0}
+        self.scan_trees = {k: PointTree(self.scan[m]) for k, m in self.scan_members.items() if len(m) > 0}
         self.unlabelled = np.flatnonzero(~np.isin(self.scan_labels, self.parts))
         labelled = np.flatnonzero(self.vertex_labels >= 0)
         self.labelled_vertices = labelled if len(labelled) else np.arange(len(self.vertex_labels))
@@ -666,18 +666,18 @@ class PartMatcher:
         for k in self.parts:
             vm, sm = self.vertex_members[k], self.scan_members[k]
             if len(sm):
-                s2m[sm] = vm[cKDTree(v[vm]).query(self.scan[sm])[1]]
+                s2m[sm] = vm[PointTree(v[vm]).query(self.scan[sm])[1]]
                 m2s[vm] = sm[self.scan_trees[k].query(v[vm])[1]]
             else:
                 m2s[vm] = -1  # no scan point of this part: its vertices follow the skeleton, not the scan
         if len(self.unlabelled):
             lv = self.labelled_vertices
-            s2m[self.unlabelled] = lv[cKDTree(v[lv]).query(self.scan[self.unlabelled])[1]]
+            s2m[self.unlabelled] = lv[PointTree(v[lv]).query(self.scan[self.unlabelled])[1]]
         dev = verts.device
         return torch.as_tensor(s2m, device=dev), torch.as_tensor(m2s, device=dev)
 
 
-def _matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: cKDTree | None
+def _matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: PointTree | None
              ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """Nearest-neighbour indices (scan -> model, model -> scan) for the terms ``direction`` uses, else None."""
     nn_s2m = _nearest(scan, verts) if direction in ("both", "scan_to_model") else None
@@ -685,7 +685,7 @@ def _matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree:
     return nn_s2m, nn_m2s
 
 
-def _mean_distances(verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree | None) -> dict[str, float]:
+def _mean_distances(verts: torch.Tensor, scan: torch.Tensor, scan_tree: PointTree | None) -> dict[str, float]:
     """Mean nearest distances scan -> model ("s2m") and model -> scan ("m2s"), metres."""
     with torch.no_grad():
         a = (scan - verts[_nearest(scan, verts)]).norm(dim=-1).mean()
@@ -743,7 +743,7 @@ def _part_matchers(labels: list[tuple[np.ndarray | None, np.ndarray | None]], ke
     return out
 
 
-def _batch_matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: cKDTree | None,
+def _batch_matches(verts: torch.Tensor, scan: torch.Tensor, direction: str, scan_tree: PointTree | None,
                    parts: list[PartMatcher | None]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """Nearest-neighbour indices of each body of verts (B, K, 3): (scan -> model (B, N), model -> scan (B, K))
     for the terms ``direction`` uses, else None; within parts for a start with a ``PartMatcher``."""
@@ -791,7 +791,7 @@ def refine_chamfer_batch(body_model: BodyModel, starts: list[BodyParams], scan_p
     scan, _ = _working_scan(scan_points, max_scan_points, seed)
     surface = _surface_indices(body_model)[::max(1, int(vertex_stride))]
     skin = Skinner(body_model, surface, device=device)
-    scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
+    scan_tree = None if scan.is_cuda else PointTree(scan.cpu().numpy())
     parts = _part_matchers(labels, keep, surface, scan)
     prior = _on(prior, device) if prior is not None else None
     free = _Free(_stack_params(starts, device))
@@ -889,7 +889,7 @@ def refine_detail(body_model: BodyModel, params: BodyParams, scan_points: torch.
     surface = torch.as_tensor(_surface_indices(body_model), dtype=torch.long, device=device)
     rest = body_model.v_template.detach().cpu().numpy()
     lap = _torch_sparse(mesh_laplacian(body_model.faces, body_model.num_vertices, rest, laplacian), device)
-    scan_tree = None if scan.is_cuda else cKDTree(scan.cpu().numpy())
+    scan_tree = None if scan.is_cuda else PointTree(scan.cpu().numpy())
     disp = torch.zeros_like(base, requires_grad=True)
     opt = torch.optim.Adam([disp], lr=lr)
 

@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from model.body_model import BodyModel
 from model.fitting import BodyParams, Skinner, _surface_indices
+from model.nearest import PointTree
 from model.synthetic import _ELBOW_AXIS, STRAIGHT_ELBOW
 from model.views import sphere_directions
 
@@ -184,7 +185,7 @@ def distinct_best(scores: np.ndarray, roots: np.ndarray, count: int, min_separat
     return np.array(picked, dtype=np.int64)
 
 
-def limb_score(limb_verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree, rest_distance: np.ndarray,
+def limb_score(limb_verts: torch.Tensor, scan: torch.Tensor, scan_tree: PointTree, rest_distance: np.ndarray,
                direction: str, cap: float = 0.3) -> np.ndarray:
     """(B,) how well B placements of one limb explain the scan: the mean over scan points of the truncated
     distance (capped at ``cap``, metres) to the nearer of the rest of the body (``rest_distance`` (N,), fixed)
@@ -203,7 +204,7 @@ def limb_score(limb_verts: torch.Tensor, scan: torch.Tensor, scan_tree: cKDTree,
         pts = scan.detach().cpu().numpy()[far]
         verts = v.cpu().numpy()
         for i in range(len(verts)):
-            d = cKDTree(verts[i]).query(pts, distance_upper_bound=cap)[0] if len(pts) else np.zeros(0)
+            d = PointTree(verts[i]).query(pts, upper_bound=cap)[0] if len(pts) else np.zeros(0)
             out[i] += (np.minimum(d, base[far]).sum() + base[~far].sum()) / len(base)
     return out
 
@@ -221,7 +222,7 @@ def most_gain(scan: np.ndarray, rest_distance: np.ndarray, limb: np.ndarray, roo
     On a scan the body already lies on (most scans, once the arms are restarted) no limb can gain, and its
     search (a third of the refinement stage's time, realval profile) is skipped."""
     extent = np.linalg.norm(middle - root) + np.linalg.norm(limb - middle, axis=1).max() + margin
-    now = np.minimum(np.minimum(rest_distance, cKDTree(limb).query(scan)[0]), cap)
+    now = np.minimum(np.minimum(rest_distance, PointTree(limb).query(scan)[0]), cap)
     floor = np.maximum(np.linalg.norm(scan - root, axis=1) - extent, settled)
     return float(np.maximum(now - floor, 0.0).sum() / len(scan))
 
@@ -265,7 +266,7 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
     scan = scan_points.detach().to(dev)
     if len(scan) > max_scan_points:
         scan = scan[torch.as_tensor(np.sort(rng.choice(len(scan), max_scan_points, replace=False)), device=dev)]
-    tree = cKDTree(scan.cpu().numpy())
+    tree = PointTree(scan.cpu().numpy())
     surface = _surface_indices(body_model)[::max(1, vertex_stride)]
     skin = Skinner(body_model, surface, device=dev)
     best = params.detach()
@@ -283,7 +284,7 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         if direction in ("both", "model_to_scan"):
             parts.append(np.minimum(tree.query(v)[0], cap).mean())
         if direction in ("both", "scan_to_model"):
-            parts.append(np.minimum(cKDTree(v).query(scan.cpu().numpy())[0], cap).mean())
+            parts.append(np.minimum(PointTree(v).query(scan.cpu().numpy())[0], cap).mean())
         return float(sum(parts))
 
     before = whole(posed(best.body_pose))
@@ -293,11 +294,11 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         members = limb_vertices(body_model, limb.root, surface)
         rest = np.setdiff1d(np.arange(len(surface)), members)
         current = posed(best.body_pose)[0]
-        rest_distance = cKDTree(current[rest].cpu().numpy()).query(scan.cpu().numpy())[0]
+        rest_distance = PointTree(current[rest].cpu().numpy()).query(scan.cpu().numpy())[0]
         # the limb is scored against the scan the rest of the body leaves open: an arm laid along the torso
         # lies on scan points too, but on points the torso already explains (an arm raised in the scan)
         open_points = scan.cpu().numpy()[rest_distance > open_distance]
-        open_tree = cKDTree(open_points) if len(open_points) >= 10 else tree
+        open_tree = PointTree(open_points) if len(open_points) >= 10 else tree
         idx = torch.as_tensor(members, device=dev)
         r, m = (limb.root - 1) * 3, (limb.middle - 1) * 3
         axis = np.array(limb.bend_axis) / np.linalg.norm(limb.bend_axis)

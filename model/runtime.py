@@ -16,8 +16,15 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def cpu_threads() -> int | None:
+    """The CPU thread cap ``NFICP_THREADS`` (at least 1), or None when unset (each library's default)."""
+    value = os.environ.get("NFICP_THREADS")
+    return max(1, int(value)) if value else None
+
+
 def apply_thread_cap() -> None:
     """``NFICP_THREADS`` caps torch's CPU threads: on a machine that also runs other work, fewer threads than
-    cores avoid OpenMP contention (measured: 10x slower at 2 threads on 2 busy cores, docs/BENCHMARKS.md)."""
-    if os.environ.get("NFICP_THREADS"):
-        torch.set_num_threads(max(1, int(os.environ["NFICP_THREADS"])))
+    cores avoid OpenMP contention (measured: 10x slower at 2 threads on 2 busy cores, docs/BENCHMARKS.md).
+    The nearest-neighbour queries' threads take the same cap (``model.nearest``)."""
+    if cpu_threads() is not None:
+        torch.set_num_threads(cpu_threads())
