@@ -33,6 +33,7 @@ from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
 from model.limb_search import legs_exchanged, search_limbs
+from model.nearest import PointTree
 from model.orientation import TILTS, orientation_matrix
 from model.template import vertex_segments
 from model.views import silhouette_overshoot, single_view
@@ -446,9 +447,9 @@ def stage_refine(engine: Engine, starts: list[BodyParams], target: torch.Tensor,
 def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float = 0.02) -> tuple[float, float]:
     """How a body (V, 3) lies on scan points (N, 3), metres: (mean distance in the direction the scan kind
     trusts, share of the points within ``within`` of a body vertex)."""
-    to_body = cKDTree(verts).query(points)[0]
+    to_body = PointTree(verts).query(points)[0]
     s2m = float(to_body.mean())
-    m2s = float(cKDTree(points).query(verts[::4])[0].mean())
+    m2s = float(PointTree(points).query(verts[::4])[0].mean())
     score = {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
     return score, float((to_body <= within).mean())
 
