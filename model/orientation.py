@@ -42,7 +42,40 @@ def upright_turn(up: np.ndarray) -> np.ndarray:
 TILTS = {name: upright_turn(axis) for name, axis in TILT_AXES.items()}
 
 
+def tilt_towards(up: np.ndarray) -> str:
+    """The tilt that stands the scan direction ``up`` (3,) up, as a name ``orientation_matrix`` takes:
+    ``"up(x,y,z)"``, the unit direction to 4 decimals (a tilt between the named ones, found from a body)."""
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    return "up({:.4f},{:.4f},{:.4f})".format(*(u + 0.0))  # + 0.0: no "-0.0000"
+
+
+def tilt_matrix(tilt: str) -> np.ndarray:
+    """(3, 3) the turn of a tilt: a ``TILTS`` name, or ``tilt_towards``'s ``"up(x,y,z)"``."""
+    if tilt in TILTS:
+        return TILTS[tilt]
+    if tilt.startswith("up(") and tilt.endswith(")"):
+        return upright_turn(np.array([float(x) for x in tilt[3:-1].split(",")]))
+    raise ValueError(f"unknown tilt {tilt!r}: one of {sorted(TILTS)} or 'up(x,y,z)'")
+
+
+def principal_tilts(points: np.ndarray, min_angle: float = np.radians(20.0)) -> list[str]:
+    """The two tilts (``tilt_towards``, one per sign) standing up the scan's principal axis, the direction of
+    most spread of ``points`` (N, 3): a person lying, leaping or diving is longest from head to feet. None
+    (``[]``) where that axis lies within ``min_angle`` (radians) of a named tilt's, which stands it up already."""
+    centred = np.asarray(points, np.float64) - np.mean(points, axis=0)
+    axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
+    named = np.array(list(TILT_AXES.values()))
+    if np.max(np.abs(named @ axis)) >= np.cos(min_angle):
+        return []
+    return [tilt_towards(axis), tilt_towards(-axis)]
+
+
+def scan_up(rot: np.ndarray) -> np.ndarray:
+    """(3,) the scan direction an orientation ``rot`` (``orientation_matrix``) stands up: the one it turns onto +Y."""
+    return np.asarray(rot)[1]
+
+
 def orientation_matrix(yaw: float, tilt: str = "upright") -> np.ndarray:
     """(3, 3) the turn a scan's normalised points get before the network (``points @ R.T``): the tilt, then
     the yaw about +Y."""
-    return yaw_matrix(yaw) @ TILTS[tilt]
+    return yaw_matrix(yaw) @ tilt_matrix(tilt)

@@ -34,7 +34,7 @@ from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
 from model.limb_search import legs_exchanged, search_limbs
 from model.nearest import PointTree
-from model.orientation import TILTS, orientation_matrix
+from model.orientation import TILTS, orientation_matrix, principal_tilts, scan_up, tilt_towards
 from model.template import vertex_segments
 from model.views import silhouette_overshoot, single_view
 from model.runtime import apply_thread_cap, resolve_device
@@ -132,6 +132,10 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
+    # not for a single view)
+    righting_angle: float | None = 0.26  # after the tilted retry: where the body's spine lies more than this (radians)
+    # from the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``)
     polish_rounds: int = 2  # more refinement rounds for the body chosen, and for it with its legs exchanged
     # (``stage_polish``; 0: none); not with refinement "none"
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
@@ -685,6 +689,23 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
                    coverage=judged[0].coverage, info=info)
 
 
+# SMPL joints whose line is the body's spine as ``righted_tilt`` stands it up: the pelvis and the neck.
+SPINE_JOINTS = (0, 12)
+
+
+def righted_tilt(engine: Engine, outcome: FitOutcome, min_angle: float) -> str | None:
+    """The tilt (``tilt_towards``) that stands the registered body's spine (pelvis to neck, ``SPINE_JOINTS``) up,
+    where it lies more than ``min_angle`` (radians) from the scan direction the body's estimate was made with up;
+    else None. The field was trained on people standing up, within ~7 degrees of +Y: a person lying or leaping
+    between the named tilts reaches it leaning (realval partial 32: 45 degrees between two horizontal axes),
+    and the body the fit finds from that estimate is the best guess of where their spine is."""
+    joints = engine.body_model.smpl.J_regressor.detach().cpu().numpy() @ body_vertices(engine, outcome.params)
+    spine = joints[SPINE_JOINTS[1]] - joints[SPINE_JOINTS[0]]
+    stood = scan_up(orientation_matrix(outcome.info["yaw"], outcome.info.get("tilt", "upright")))
+    angle = float(np.arccos(np.clip(spine @ stood / max(np.linalg.norm(spine), 1e-9), -1.0, 1.0)))
+    return tilt_towards(spine) if angle > min_angle else None
+
+
 def preferred_hypothesis(scores: list[float], margin: float) -> int:
     """Index of the hypothesis to keep, given each one's surface score (lower is better) in the order the
     screening ranked them: a later one replaces the one kept only when it lies better by more than ``margin``
@@ -839,13 +860,20 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         # and refine the one whose fitted body lies best on the scan (and any within the margin of it).
         progress("retry", 0.80)
         t0 = time.perf_counter()
+        half = max(1, opts.screen_yaws // 2)
         tilted = sorted((r, y, t) for t in TILTS if t != "upright"
-                        for r, y in stage_orient(engine, pts_norm, norm, opts, tilt=t,
-                                                 yaws=max(1, opts.screen_yaws // 2)))
+                        for r, y in stage_orient(engine, pts_norm, norm, opts, tilt=t, yaws=half))
+        candidates = [(y, t) for _, y, t in tilted[:max(1, opts.tilt_candidates)]]
+        if opts.principal_tilts and opts.kind != "partial":
+            # a person lying between the named tilts' axes: their principal axis stood up, each way, with the
+            # best-screened yaw; candidates beside the named ones, not ranked against them by the screening.
+            # Not for a single view: a view's fitted bodies told head from feet wrongly (realval partial 32,
+            # a leap: 47.3 -> 72.1 cm; partial 11.76 -> 13.67 cm with them, 10 21.5 -> 19.9)
+            candidates += [(stage_orient(engine, pts_norm, norm, opts, tilt=t, yaws=half)[0][1], t)
+                           for t in principal_tilts(pts_norm)]
         timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
         t0 = time.perf_counter()
-        ranked = stage_rank_by_fit(engine, [stage_estimate(engine, pts_norm, y, opts, t)
-                                            for _, y, t in tilted[:max(1, opts.tilt_candidates)]],
+        ranked = stage_rank_by_fit(engine, [stage_estimate(engine, pts_norm, y, opts, t) for y, t in candidates],
                                    norm, work_metric, opts.kind, view_axis)
         timings["rank_tilted"] = round(time.perf_counter() - t0, 3)
         metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
@@ -854,6 +882,15 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         # another field: the right tilt's fit 0.4% behind a wrong one): each gets the coarse passes, which decide
         tied = [est for score, est in ranked if score <= ranked[0][0] * (1.0 + opts.hypothesis_margin)]
         outcome = better_of(outcome, tied)
+        righted = None if opts.righting_angle is None else righted_tilt(engine, outcome, opts.righting_angle)
+        if righted is not None:
+            # the body found stands between the tilts tried: estimate once more with its spine stood up (the
+            # yaw screened as the tilts are, half the yaws)
+            t0 = time.perf_counter()
+            yaw = stage_orient(engine, pts_norm, norm, opts, tilt=righted, yaws=half)[0][1]
+            outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts, righted)])
+            timings["righted"] = round(time.perf_counter() - t0, 3)
+            metrics["righted_tilt"] = righted
     if retries:
         metrics["retries"] = retries
     else:

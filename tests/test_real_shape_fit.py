@@ -5,14 +5,16 @@ truth; the failure is put in by hand."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
+from model.orientation import principal_tilts, scan_up, tilt_towards, upright_turn
 from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
                             orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
                             stage_fit_and_refine)
 from model.scan_io import Scan, normalize
-from model.synthetic import ScanOptions, SyntheticBody, make_scan
+from model.synthetic import ScanOptions, SyntheticBody, make_scan, yaw_matrix
 
 ARM_CHAIN = (18, 19, 20, 21, 22, 23)  # elbows, wrists, hands
 
@@ -299,3 +301,44 @@ def test_a_box_against_the_foot_of_a_person_on_a_floor_is_found_after_the_first_
     assert (labels[n + len(floor):] < 0).mean() > 0.8
     assert (labels[n:n + len(floor)] < 0).mean() > 0.95 and (labels[:n] < 0).mean() < 0.02
     assert np.linalg.norm(reg.vertices - body.vertices, axis=1).mean() < 0.04
+
+
+def test_a_person_lying_between_the_named_tilts_is_stood_up_along_the_scans_principal_axis(engine):
+    # The same body lying on its back, turned 45 degrees about +Y: its head points between two horizontal
+    # axes, so every named tilt gives the network a body leaning 45 degrees (it was trained within ~7 of
+    # upright; realval partial 32, a leap, lies so). The tilted retry also stands the scan's longest axis up,
+    # both ways, and the fitted bodies choose (named tilts only: the body registered upside down, 91 cm).
+    verts, points = _lying_body(engine)
+    turn = yaw_matrix(np.pi / 4)
+    verts, points = verts @ turn.T, points @ turn.T
+    scan = Scan(points=points, faces=None, normals=None, file_type="ply")
+    quick = dict(screen_yaws=4, max_retries=0, arm_restarts=False, limb_search=False, tilt_candidates=2,
+                 polish_rounds=0)
+    reg = register_scan(engine, scan, RegistrationOptions(**quick))
+    error = np.linalg.norm(reg.vertices - verts, axis=1).mean()
+    assert reg.metrics["tilt"].startswith("up("), (reg.metrics["tilt"], reg.metrics.get("retries"))
+    assert error < 0.03, (error, reg.metrics.get("retries"))
+    stood = scan_up(orientation_matrix(0.0, reg.metrics["tilt"]))
+    head = turn @ np.array([0.0, 0.0, -1.0])  # the lying body's head direction (-Z), turned with it
+    assert stood @ head > np.cos(np.radians(15))
+
+
+def test_principal_tilts_stand_the_longest_axis_up_both_ways_unless_a_named_tilt_does():
+    rng = np.random.default_rng(0)
+    along = rng.normal(size=(3000, 3)) * [0.1, 0.15, 0.8]  # longest along Z: z_up / minus_z_up stand it up
+    assert principal_tilts(along) == []
+    axis = np.array([1.0, 0.3, -1.0]) / np.linalg.norm([1.0, 0.3, -1.0])
+    turn = upright_turn(axis).T  # takes +Y onto the axis
+    diagonal = (rng.normal(size=(3000, 3)) * [0.1, 0.8, 0.15]) @ turn.T + [0.2, 0.0, 0.1]
+    tilts = principal_tilts(diagonal)
+    assert len(tilts) == 2
+    ups = [scan_up(orientation_matrix(0.3, t)) for t in tilts]
+    assert abs(ups[0] @ axis) > 0.99 and ups[0] @ ups[1] < -0.999
+    for t in tilts:  # each a rotation that takes its direction onto +Y
+        rot = orientation_matrix(0.0, t)
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
+        np.testing.assert_allclose(rot @ scan_up(rot), [0, 1, 0], atol=1e-9)
+    assert tilt_towards([0.0, -2.0, 0.0]) == "up(0.0000,-1.0000,0.0000)"  # unit, and no "-0.0000"
+    np.testing.assert_allclose(orientation_matrix(0.0, tilt_towards([1.0, 0.0, 0.0])), TILTS["x_up"], atol=1e-12)
+    with pytest.raises(ValueError, match="unknown tilt"):
+        orientation_matrix(0.0, "sideways")
