@@ -134,8 +134,8 @@ class RegistrationOptions:
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
     # not for a single view)
-    righting_angle: float | None = 0.26  # after the tilted retry: where the body's spine lies more than this (radians)
-    # from the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``)
+    righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
+    # the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``; pi: never)
     polish_rounds: int = 2  # more refinement rounds for the body chosen, and for it with its legs exchanged
     # (``stage_polish``; 0: none); not with refinement "none"
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
@@ -882,7 +882,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         # another field: the right tilt's fit 0.4% behind a wrong one): each gets the coarse passes, which decide
         tied = [est for score, est in ranked if score <= ranked[0][0] * (1.0 + opts.hypothesis_margin)]
         outcome = better_of(outcome, tied)
-        righted = None if opts.righting_angle is None else righted_tilt(engine, outcome, opts.righting_angle)
+        righted = righted_tilt(engine, outcome, opts.righting_angle)
         if righted is not None:
             # the body found stands between the tilts tried: estimate once more with its spine stood up (the
             # yaw screened as the tilts are, half the yaws)

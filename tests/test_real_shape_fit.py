@@ -342,3 +342,22 @@ def test_principal_tilts_stand_the_longest_axis_up_both_ways_unless_a_named_tilt
     np.testing.assert_allclose(orientation_matrix(0.0, tilt_towards([1.0, 0.0, 0.0])), TILTS["x_up"], atol=1e-12)
     with pytest.raises(ValueError, match="unknown tilt"):
         orientation_matrix(0.0, "sideways")
+
+
+def test_righting_stands_a_leaning_spine_up_and_leaves_an_upright_one_alone(engine):
+    from model.pipeline import FitOutcome, righted_tilt
+
+    def outcome(lean: float, tilt: str = "upright") -> FitOutcome:
+        params = BodyParams(betas=torch.zeros(1, 10), body_pose=torch.zeros(1, 69),
+                            global_orient=torch.tensor([[0.0, 0.0, lean]]), transl=torch.zeros(1, 3),
+                            scale=torch.ones(1, 1))
+        return FitOutcome(params, params, None, np.zeros((690, 3)), {"yaw": 0.3, "tilt": tilt})
+
+    assert righted_tilt(engine, outcome(0.1), min_angle=0.26) is None  # leaning 6 degrees: as it was estimated
+    tilt = righted_tilt(engine, outcome(0.7), min_angle=0.26)  # leaning 40 degrees towards -X
+    stood = scan_up(orientation_matrix(0.0, tilt))
+    assert np.degrees(np.arccos(stood @ [-np.sin(0.7), np.cos(0.7), 0.0])) < 5.0, tilt
+    # against the direction its estimate stood up, not against +Y: lying along +X, estimated with x_up
+    lying = outcome(-np.pi / 2, "x_up")
+    assert righted_tilt(engine, lying, min_angle=0.26) is None
+    assert righted_tilt(engine, lying, min_angle=np.pi) is None  # pi: never
