@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from model.nearest import PointTree
+from model.runtime import cpu_threads
 
 
 def test_point_tree_matches_scipy_on_a_body_sized_cloud():
@@ -40,3 +41,12 @@ def test_point_tree_refuses_no_points_and_answers_no_queries():
         PointTree(np.zeros((0, 3)))
     dist, idx = PointTree(np.zeros((1, 3))).query(np.zeros((0, 3)))
     assert dist.shape == idx.shape == (0,)
+
+
+def test_the_thread_cap_is_read_from_nficp_threads(monkeypatch):
+    monkeypatch.setenv("NFICP_THREADS", "3")
+    assert cpu_threads() == 3
+    monkeypatch.setenv("NFICP_THREADS", "0")
+    assert cpu_threads() == 1  # at least one
+    monkeypatch.delenv("NFICP_THREADS")
+    assert cpu_threads() is None  # unset: each library's own default

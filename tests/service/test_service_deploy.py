@@ -136,7 +136,8 @@ def test_compose_health_stop_grace_and_threads():
         env = _env(w)
         assert int(_compose_default(env["NFICP_THREADS"])) >= 1
         assert env["OMP_NUM_THREADS"] == env["NFICP_THREADS"], name
-    assert 'os.environ["NFICP_THREADS"]' in (ROOT / "model" / "runtime.py").read_text()
+    assert 'os.environ.get("NFICP_THREADS")' in (ROOT / "model" / "runtime.py").read_text()  # the engine reads it
+    # (model.runtime.cpu_threads; its behaviour: tests/test_nearest.py, without torch in this process)
 
 
 def test_dockerfile_mirrors_the_readme_setup():
