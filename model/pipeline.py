@@ -868,7 +868,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
             # a person lying between the named tilts' axes: their principal axis stood up, each way, with the
             # best-screened yaw; candidates beside the named ones, not ranked against them by the screening.
             # Not for a single view: a view's fitted bodies told head from feet wrongly (realval partial 32,
-            # a leap: 47.3 -> 72.1 cm; partial 11.76 -> 13.67 cm with them, 10 21.5 -> 19.9)
+            # a leap: 48.1 -> 72.5 cm per shape; partial 11.76 -> 13.67 cm with them, 10 21.5 -> 18.9)
             candidates += [(stage_orient(engine, pts_norm, norm, opts, tilt=t, yaws=half)[0][1], t)
                            for t in principal_tilts(pts_norm)]
         timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
