@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -132,6 +132,8 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    tilt_tie: float = 0.03  # tilted candidates whose fitted bodies lie within this share of the best one's score
+    # all get the coarse passes, which choose (``tied_with_best``)
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
     # not for a single view)
     righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
@@ -318,6 +320,18 @@ def screened_hypotheses(orients: list[tuple[float, float]], count: int, tie: flo
     best = orients[0][0]
     return [yaw for i, (residual, yaw) in enumerate(orients[:max(1, count)])
             if i == 0 or tie is None or residual <= best * (1.0 + tie)]
+
+
+def tied_with_best(ranked: list[tuple[float, Any]], tie: float) -> list[Any]:
+    """The items of ``ranked`` [(score, item)], lowest score first, whose score lies within ``tie`` (a share)
+    of the best's: the best one and those its score cannot tell from it.
+
+    The tilted candidates are ranked by a body fitted to the field's 690 points alone, before any pass over
+    the scan: a rough score (~0.1 m on real people against ~0.03 once refined), which put a wrong yaw of the
+    right tilt 1.3% ahead of the right one (realval clutter 32: 28 -> 5.1 cm with both coarse-passed), as
+    the screening's residuals tie within ``screen_tie``; a refined score varies by ~1% (``hypothesis_margin``)."""
+    best = ranked[0][0]
+    return [item for score, item in ranked if score <= best * (1.0 + tie)]
 
 
 def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float = np.pi / 2) -> float | None:
@@ -878,9 +892,10 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         timings["rank_tilted"] = round(time.perf_counter() - t0, 3)
         metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
                                         for score, est in ranked]
-        # fitted bodies that lie within the margin of the best are a tie the fit cannot break (realval 32 with
-        # another field: the right tilt's fit 0.4% behind a wrong one): each gets the coarse passes, which decide
-        tied = [est for score, est in ranked if score <= ranked[0][0] * (1.0 + opts.hypothesis_margin)]
+        # fitted bodies that lie within ``tilt_tie`` of the best are a tie the fit cannot break (realval 32 with
+        # another field: the right tilt's fit 0.4% behind a wrong one; as clutter, 1.3% behind): each gets the
+        # coarse passes, which decide
+        tied = tied_with_best(ranked, opts.tilt_tie)
         outcome = better_of(outcome, tied)
         righted = righted_tilt(engine, outcome, opts.righting_angle)
         if righted is not None:

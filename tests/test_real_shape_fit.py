@@ -12,7 +12,7 @@ from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.orientation import principal_tilts, scan_up, tilt_towards, upright_turn
 from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
                             orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
-                            stage_fit_and_refine)
+                            stage_fit_and_refine, tied_with_best)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan, yaw_matrix
 
@@ -199,6 +199,15 @@ def test_a_second_yaw_is_a_hypothesis_only_where_the_screening_ties():
     assert screened_hypotheses(screened, 2, tie=None) == [3.93, 0.79]  # no tie rule: the count alone
     assert screened_hypotheses(screened, 1, tie=0.5) == [3.93]
     assert screened_hypotheses(screened[:1], 2, tie=0.03) == [3.93]
+
+
+def test_tilted_candidates_within_the_tie_of_the_best_are_all_kept_in_rank_order():
+    ranked = [(0.1406, "a"), (0.1424, "b"), (0.1450, "c"), (0.19, "d")]  # realval clutter 32's four, rounded
+    assert tied_with_best(ranked, 0.03) == ["a", "b"]
+    assert tied_with_best(ranked, 0.01) == ["a"]
+    assert tied_with_best(ranked, 0.0) == ["a"]
+    assert tied_with_best(ranked, 0.5) == ["a", "b", "c", "d"]
+    assert RegistrationOptions().tilt_tie == 0.03
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
