@@ -317,9 +317,8 @@ def screened_hypotheses(orients: list[tuple[float, float]], count: int, tie: flo
     Where the screening cannot tell two yaws apart, which of them comes first is chance (realval clutter 34: a
     few foot points taken with the floor swapped two yaws 2% apart), and only their fitted bodies can decide;
     where it can, the second costs a scan's fit and refinement again for nothing."""
-    best = orients[0][0]
-    return [yaw for i, (residual, yaw) in enumerate(orients[:max(1, count)])
-            if i == 0 or tie is None or residual <= best * (1.0 + tie)]
+    head = orients[:max(1, count)]
+    return [yaw for _, yaw in head] if tie is None else tied_with_best(head, tie)
 
 
 def tied_with_best(ranked: list[tuple[float, Any]], tie: float) -> list[Any]:
@@ -331,7 +330,7 @@ def tied_with_best(ranked: list[tuple[float, Any]], tie: float) -> list[Any]:
     right tilt 1.3% ahead of the right one (realval clutter 32: 28 -> 5.1 cm with both coarse-passed), as
     the screening's residuals tie within ``screen_tie``; a refined score varies by ~1% (``hypothesis_margin``)."""
     best = ranked[0][0]
-    return [item for score, item in ranked if score <= best * (1.0 + tie)]
+    return [ranked[0][1]] + [item for score, item in ranked[1:] if score <= best * (1.0 + tie)]
 
 
 def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float = np.pi / 2) -> float | None:
