@@ -113,7 +113,8 @@ class RegistrationOptions:
     hypothesis_margin: float = 0.01  # ... best by more than this share of the surface distance, else the better-screened
     screen_tie: float | None = 0.03  # a later yaw is a hypothesis only if screened within this share of the best
     # (None: always, up to fit_hypotheses): where the screening cannot tell them apart (screened_hypotheses)
-    max_refine_points: int = 6000
+    max_refine_points: int = 10000  # = stage_working_points' cap: every working point (6000 before session 28:
+    # realval clean 3.91 / 3.03 -> 3.76 / 2.92 cm alone, ~0.3 s a scan)
     chamfer_sigma: tuple[float, float] = (0.05, 0.015)  # robust kernel scale (m), annealed from first to second
     chamfer_iters: int = 150
     refine_vertex_stride: int = 2  # every n-th body surface vertex in the full refinements' Chamfer terms, but for
@@ -132,14 +133,17 @@ class RegistrationOptions:
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    tilt_margin: float = 0.2  # a tilted orientation replaces an upright one only where its body lies better on the
+    # scan by more than this share (``replaces``): the scan's stated up is the prior
     tilt_tie: float = 0.03  # tilted candidates whose fitted bodies lie within this share of the best one's score
     # all get the coarse passes, which choose (``tied_with_best``)
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
     # not for a single view)
     righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
     # the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``; pi: never)
-    polish_rounds: int = 2  # more refinement rounds for the body chosen, and for it with its legs exchanged
-    # (``stage_polish``; 0: none); not with refinement "none"
+    polish_rounds: int = 3  # more refinement rounds for the body chosen, and for it with its legs exchanged
+    # (``stage_polish``; 0: none); not with refinement "none". With every working point refined, realval clean:
+    # 2 rounds 3.76 / 2.92 cm, 3 3.65 / 2.86, 4 3.65 / 2.82 (~1.3 s a round)
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
     # the registered body leaves unexplained (``model.clutter.solid_pieces``) and register again
 
@@ -719,6 +723,21 @@ def righted_tilt(engine: Engine, outcome: FitOutcome, min_angle: float) -> str |
     return tilt_towards(spine) if angle > min_angle else None
 
 
+def replaces(retry: FitOutcome, outcome: FitOutcome, tilt_margin: float) -> bool:
+    """Whether a retry's registration replaces the one kept: its body lies better on the scan (lower surface
+    distance), and by more than ``tilt_margin`` of the kept one's where the retry lays an upright scan on its
+    side (a tilted orientation against an upright one).
+
+    The scan's up axis is what the user said (``up``) and most people are scanned upright; the tilted retry
+    is there for those who are not (a cartwheel, a kick, someone lying), whose upright registrations lie 55-75%
+    worse than the tilted ones on realval (clean, points and partial 10 and 32). Where an upright person's
+    registration is poor for other reasons (a raised arm missed), a tilted one can lie a little better and be
+    wrong: realval points 39 (sitting, 9% better tilted: 4.4 -> 16.9 cm per shape) and 28 (5%: 3.1 -> 5.2)."""
+    upright = outcome.info.get("tilt", "upright") == "upright"
+    margin = tilt_margin if upright and retry.info.get("tilt", "upright") != "upright" else 0.0
+    return retry.surface_distance < outcome.surface_distance * (1.0 - margin)
+
+
 def preferred_hypothesis(scores: list[float], margin: float) -> int:
     """Index of the hypothesis to keep, given each one's surface score (lower is better) in the order the
     screening ranked them: a later one replaces the one kept only when it lies better by more than ``margin``
@@ -851,12 +870,12 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
 
     def better_of(outcome: FitOutcome, ests: list[TemplateEstimate]) -> FitOutcome:
         """Fit and refine one more orientation's estimate (the best of ``ests`` after the coarse passes); the
-        better surface wins."""
+        better surface wins (``replaces``: a tilted one over an upright one by ``tilt_margin``)."""
         retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
         yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
                         "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
-        return retry if retry.surface_distance < outcome.surface_distance else outcome
+        return retry if replaces(retry, outcome, opts.tilt_margin) else outcome
 
     while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
         # A poor fit is often a wrong orientation (the screening can rank a yaw and its neighbour first, and

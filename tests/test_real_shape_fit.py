@@ -10,9 +10,9 @@ import torch
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.orientation import principal_tilts, scan_up, tilt_towards, upright_turn
-from model.pipeline import (TILTS, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
+from model.pipeline import (TILTS, FitOutcome, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
                             orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
-                            stage_fit_and_refine, tied_with_best)
+                            replaces, stage_fit_and_refine, tied_with_best)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan, yaw_matrix
 
@@ -208,6 +208,22 @@ def test_tilted_candidates_within_the_tie_of_the_best_are_all_kept_in_rank_order
     assert tied_with_best(ranked, 0.0) == ["a"]
     assert tied_with_best(ranked, 0.5) == ["a", "b", "c", "d"]
     assert RegistrationOptions().tilt_tie == 0.03
+
+
+def test_a_tilted_retry_replaces_an_upright_registration_only_by_the_margin():
+    def outcome(surface: float, tilt: str = "upright") -> FitOutcome:
+        return FitOutcome(None, None, None, np.zeros((690, 3)), {"yaw": 0.0, "tilt": tilt}, surface, 0.7)
+
+    upright, margin = outcome(0.0385), RegistrationOptions().tilt_margin
+    assert margin == 0.2
+    assert not replaces(outcome(0.0349, "z_up"), upright, margin)  # realval points 39: 9% better, and wrong
+    assert replaces(outcome(0.0231, "up(0.1624,0.6150,-0.7716)"), outcome(0.0717), margin)  # realval 10's kick
+    assert replaces(outcome(0.0349, "z_up"), upright, 0.0)
+    # between two upright or two tilted registrations the better one wins, by any amount
+    assert replaces(outcome(0.0380), upright, margin) and not replaces(outcome(0.0390), upright, margin)
+    assert replaces(outcome(0.0300, "x_up"), outcome(0.0310, "z_up"), margin)
+    # an upright retry after a tilted one won (the righting, another yaw) needs no margin either
+    assert replaces(outcome(0.0300), outcome(0.0310, "z_up"), margin)
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
