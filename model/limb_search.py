@@ -51,24 +51,41 @@ LIMBS = (
     Limb("right_arm", 17, 19, tuple(float(x) for x in _ELBOW_AXIS[18]), ARM_BENDS),
 )
 TWISTS = (0.0, np.pi / 2, np.pi, -np.pi / 2)  # about the bone, for the candidates aimed at the scan
-# SMPL joints of the legs, (left, right): hips, knees, ankles, feet.
+# SMPL joints of the legs and of the arms, (left, right): hips, knees, ankles, feet; collars, shoulders, elbows,
+# wrists, hands.
 LEG_PAIRS = ((1, 2), (4, 5), (7, 8), (10, 11))
+ARM_PAIRS = ((13, 14), (16, 17), (18, 19), (20, 21), (22, 23))
+
+
+def sides_exchanged(body_pose: torch.Tensor, pairs: tuple[tuple[int, int], ...]) -> torch.Tensor:
+    """(B, 69) -> (B, 69): for each (left, right) SMPL joint pair of ``pairs``, each joint takes the other's
+    rotation mirrored across the body's sagittal plane (axis-angle (x, y, z) -> (x, -y, -z); SMPL's rest joint
+    frames are mirror-symmetric). Twice is no change."""
+    src = body_pose.reshape(len(body_pose), 23, 3)
+    pose = src.clone()
+    sign = torch.tensor([1.0, -1.0, -1.0], dtype=pose.dtype, device=pose.device)
+    for left, right in pairs:
+        pose[:, left - 1], pose[:, right - 1] = src[:, right - 1] * sign, src[:, left - 1] * sign
+    return pose.reshape(len(body_pose), 69)
 
 
 def legs_exchanged(body_pose: torch.Tensor) -> torch.Tensor:
-    """(B, 69) -> (B, 69): each leg takes the other's joint rotations mirrored across the pelvis's sagittal
-    plane (axis-angle (x, y, z) -> (x, -y, -z); SMPL's rest joint frames are mirror-symmetric).
+    """(B, 69) -> (B, 69): each leg takes the other's joint rotations mirrored (``sides_exchanged``).
 
     Legs spread in one plane (a leap, a stride, a lunge) show a scan nearly the same shape whichever leg is
     forward: only the crotch tells, so a search that places one leg at a time (``search_limbs``) can put each
     on the other's points (realval 32, a leap: 19.8 cm per shape, 3.9 with its legs exchanged). Legs held
     symmetrically are unchanged by this."""
-    src = body_pose.reshape(len(body_pose), 23, 3)
-    pose = src.clone()
-    sign = torch.tensor([1.0, -1.0, -1.0], dtype=pose.dtype, device=pose.device)
-    for left, right in LEG_PAIRS:
-        pose[:, left - 1], pose[:, right - 1] = src[:, right - 1] * sign, src[:, left - 1] * sign
-    return pose.reshape(len(body_pose), 69)
+    return sides_exchanged(body_pose, LEG_PAIRS)
+
+
+def arms_exchanged(body_pose: torch.Tensor) -> torch.Tensor:
+    """(B, 69) -> (B, 69): each arm takes the other's joint rotations mirrored (``sides_exchanged``).
+
+    Arms crossed or held together in front of the body (a guard, a fist at the face, arms folded) leave which
+    arm is which to a few points where they meet, and the limb search places one arm at a time, as with legs
+    spread in one plane."""
+    return sides_exchanged(body_pose, ARM_PAIRS)
 
 
 def _aim(d0: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, 
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
 from model.scan_io import Normalization, Scan, normalize
-from model.limb_search import legs_exchanged, search_limbs
+from model.limb_search import arms_exchanged, legs_exchanged, search_limbs
 from model.nearest import PointTree
 from model.orientation import TILTS, orientation_matrix, principal_tilts, scan_up, tilt_towards
 from model.template import vertex_segments
@@ -651,18 +651,21 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                       judged.score, judged.coverage, [(x.yaw, x.tilt) for x in estimates if x is not est])
 
 
-# Legs exchanged (``legs_exchanged``) that move no vertex farther than this (m) are the same legs: held
-# symmetrically (standing), so not polished a second time.
+# Legs (or arms) exchanged that move no vertex farther than this (m) are the same limbs: held symmetrically
+# (standing), so not polished a second time.
 LEGS_DISTINCT = 0.05
+# The other bodies the polish's first round also refines: the limbs of each pair the other way round.
+EXCHANGES = {"legs_exchanged": legs_exchanged, "arms_exchanged": arms_exchanged}
 
 
 def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, opts: RegistrationOptions,
                  view_axis: np.ndarray | None = None) -> FitOutcome:
     """More refinement rounds (``opts.polish_rounds``) for the body ``outcome`` settled on, against the scan's
     working points ``work_metric`` (M, 3): each the label-free coarse pass and the full refinement again, from
-    it and, where that is another body, from it with its legs exchanged (``legs_exchanged``), the two in one
-    batch in the first round; the better-lying of them then (``body_score``, as orientations are compared)
-    goes on alone, and replaces the outcome if it lies better than the outcome did.
+    it and, where that is another body, from it with its legs exchanged (``legs_exchanged``) and with its arms
+    exchanged (``arms_exchanged``), all in one batch in the first round; the better-lying of them then
+    (``body_score``, as orientations are compared) goes on alone, and replaces the outcome if it lies better
+    than the outcome did.
 
     Each round's kernels anneal to 3 cm (coarse) and 1.5 cm (full), after which scan parts farther from the
     body stop pulling; annealing again from wide pulls them in. From the session-23 registrations of realval
@@ -670,18 +673,22 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
     Which leg is which is nearly invisible in the scan where the legs are spread in one plane, and the limb
     search places one leg at a time: the two bodies, given the same rounds, are told apart by their surfaces
     where nothing earlier tells (realval 32, a leap: 19.8 -> 3.9 cm per shape). Both: realval clean 5.93 / 3.82
-    -> 3.90 / 2.98 cm."""
+    -> 3.90 / 2.98 cm. The arms the other way round too (session 28): realval partial 11.64 -> 11.55 cm (25, a
+    guard, 9.2 -> 8.8), clean the same, ~0.5 s a scan."""
     if opts.polish_rounds <= 0 or opts.refinement == "none":
         return outcome
     target, _ = refinement_points(work_metric, None, opts)
-    starts = [outcome.params.detach()]
-    exchanged = outcome.params.detach()
-    exchanged.body_pose = legs_exchanged(exchanged.body_pose)
-    spread = float(np.linalg.norm(body_vertices(engine, exchanged) - body_vertices(engine, outcome.params),
-                                  axis=1).max())
-    if spread > LEGS_DISTINCT:
-        starts.append(exchanged)
-    record = {"before_m": round(outcome.surface_distance, 5), "legs_spread_m": round(spread, 4)}
+    starts, names = [outcome.params.detach()], ["as_settled"]
+    record = {"before_m": round(outcome.surface_distance, 5)}
+    settled = body_vertices(engine, outcome.params)
+    for name, exchange in EXCHANGES.items():
+        other = outcome.params.detach()
+        other.body_pose = exchange(other.body_pose)
+        spread = float(np.linalg.norm(body_vertices(engine, other) - settled, axis=1).max())
+        record[name.split("_")[0] + "_spread_m"] = round(spread, 4)
+        if spread > LEGS_DISTINCT:
+            starts.append(other)
+            names.append(name)
     for r in range(opts.polish_rounds):
         coarse = stage_part_refine(engine, [(start, None, False) for start in starts], target, opts)
         # the last round over every surface vertex (the earlier ones over every refine_vertex_stride-th), and
@@ -694,7 +701,8 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         k = int(np.argmin([j.score for j in judged]))
         if r == 0:  # the legs decided after the first round (the coarse pass alone cannot tell: realval 32, session
             # 25: the exchanged legs' coarse pass 13% behind, their refinement 1% ahead); later rounds refine the winner
-            record.update(legs_exchanged=k == 1, first_round_m=[round(j.score, 5) for j in judged])
+            record.update({name: names[k] == name for name in EXCHANGES},
+                          first_round_m=[round(j.score, 5) for j in judged])
         refined, judged = [refined[k]], [judged[k]]
         starts = [refined[0][0]]
     record["after_m"] = round(judged[0].score, 5)

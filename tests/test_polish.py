@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from model.fitting import BodyParams
-from model.limb_search import legs_exchanged
+from model.limb_search import arms_exchanged, legs_exchanged
 from model.pipeline import FitOutcome, RegistrationOptions, body_score, body_vertices, stage_polish
 from model.synthetic import ScanOptions, SyntheticBody, make_scan
 
@@ -52,17 +52,24 @@ def _outcome(engine, params: BodyParams, points: np.ndarray) -> FitOutcome:
                       info={}, surface_distance=judged.score, coverage=judged.coverage)
 
 
+def _scan_and_error(engine, truth: BodyParams, joints: list[int], seed: int):
+    """A scan of the ``truth`` body (2 mm noise) and the mean distance (m) of a body's vertices mostly skinned to
+    ``joints`` from the truth's."""
+    verts = body_vertices(engine, truth)
+    body = SyntheticBody(np.zeros(10), truth.body_pose[0].numpy(), truth.global_orient[0].numpy(), verts,
+                         engine.body_model.faces)
+    points = make_scan(body, ScanOptions(num_points=6000, noise=0.002), np.random.default_rng(seed)).points
+    w = engine.body_model.smpl.lbs_weights.detach().cpu().numpy()
+    part = np.flatnonzero(w[:, joints].sum(1) > 0.5)
+    return points, lambda params: float(np.linalg.norm(body_vertices(engine, params)[part] - verts[part],
+                                                       axis=1).mean())
+
+
 def test_a_stride_registered_with_its_legs_the_wrong_way_round_is_polished_back_and_a_right_one_kept(engine):
     truth = _stride(engine)
-    verts = body_vertices(engine, truth)
-    body = SyntheticBody(np.zeros(10), truth.body_pose[0].numpy(), np.array([0, 0.4, 0.0]), verts,
-                         engine.body_model.faces)
-    points = make_scan(body, ScanOptions(num_points=6000, noise=0.002), np.random.default_rng(11)).points
-    w = engine.body_model.smpl.lbs_weights.detach().cpu().numpy()
-    legs = np.flatnonzero(w[:, [1, 2, 4, 5, 7, 8, 10, 11]].sum(1) > 0.5)
+    points, error = _scan_and_error(engine, truth, [1, 2, 4, 5, 7, 8, 10, 11], seed=11)
     swapped = truth.detach()
     swapped.body_pose = legs_exchanged(truth.body_pose)
-    error = lambda params: float(np.linalg.norm(body_vertices(engine, params)[legs] - verts[legs], axis=1).mean())
     assert error(swapped) > 0.08  # each leg where the other one is
 
     opts = RegistrationOptions()
@@ -75,3 +82,28 @@ def test_a_stride_registered_with_its_legs_the_wrong_way_round_is_polished_back_
     kept = stage_polish(engine, _outcome(engine, truth, points), points, opts)
     assert not kept.info["polish"]["legs_exchanged"], kept.info
     assert error(kept.params) < 0.02, (error(kept.params), kept.info)
+
+
+def _one_arm_raised(engine) -> BodyParams:
+    """The left arm raised to the side above the shoulder, the right one down along the body."""
+    pose = torch.zeros(1, 69)
+    pose[0, 15 * 3 + 2] = 1.3  # left shoulder (joint 16), z: up
+    pose[0, 16 * 3 + 2] = 0.6  # right shoulder (joint 17), z: down from the rest A pose
+    return BodyParams(betas=torch.zeros(1, 10), body_pose=pose, global_orient=torch.tensor([[0.0, -0.5, 0.0]]),
+                      transl=torch.tensor([[0.0, 0.0, 0.1]]), scale=torch.ones(1, 1))
+
+
+def test_a_body_registered_with_its_arms_the_wrong_way_round_is_polished_back(engine):
+    truth = _one_arm_raised(engine)
+    assert torch.equal(arms_exchanged(arms_exchanged(truth.body_pose)), truth.body_pose)
+    assert torch.equal(arms_exchanged(truth.body_pose)[:, :12 * 3], truth.body_pose[:, :12 * 3])  # legs, spine
+    points, error = _scan_and_error(engine, truth, [16, 17, 18, 19, 20, 21, 22, 23], seed=12)
+    swapped = truth.detach()
+    swapped.body_pose = arms_exchanged(truth.body_pose)
+    assert error(swapped) > 0.1  # the raised arm on the other side
+
+    out = stage_polish(engine, _outcome(engine, swapped, points), points, RegistrationOptions())
+    assert out.info["polish"]["arms_exchanged"] and not out.info["polish"]["legs_exchanged"], out.info
+    assert error(out.params) < 0.02, (error(out.params), out.info)
+    kept = stage_polish(engine, _outcome(engine, truth, points), points, RegistrationOptions())
+    assert not kept.info["polish"]["arms_exchanged"] and error(kept.params) < 0.02, kept.info
