@@ -141,7 +141,7 @@ class RegistrationOptions:
     # not for a single view)
     righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
     # the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``; pi: never)
-    polish_rounds: int = 3  # more refinement rounds for the body chosen, and for it with its legs exchanged
+    polish_rounds: int = 3  # more refinement rounds for the body chosen, and for it with its legs or arms exchanged
     # (``stage_polish``; 0: none); not with refinement "none". With every working point refined, realval clean:
     # 2 rounds 3.76 / 2.92 cm, 3 3.65 / 2.86, 4 3.65 / 2.82 (~1.3 s a round)
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
@@ -653,9 +653,9 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
 
 # Legs (or arms) exchanged that move no vertex farther than this (m) are the same limbs: held symmetrically
 # (standing), so not polished a second time.
-LEGS_DISTINCT = 0.05
-# The other bodies the polish's first round also refines: the limbs of each pair the other way round.
-EXCHANGES = {"legs_exchanged": legs_exchanged, "arms_exchanged": arms_exchanged}
+LIMBS_DISTINCT = 0.05
+# The other bodies the polish's first round also refines: each pair of limbs the other way round.
+EXCHANGES = {"legs": legs_exchanged, "arms": arms_exchanged}
 
 
 def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, opts: RegistrationOptions,
@@ -678,17 +678,17 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
     if opts.polish_rounds <= 0 or opts.refinement == "none":
         return outcome
     target, _ = refinement_points(work_metric, None, opts)
-    starts, names = [outcome.params.detach()], ["as_settled"]
+    starts, names = [outcome.params.detach()], [None]  # the body settled on, then the exchanged limbs' bodies
     record = {"before_m": round(outcome.surface_distance, 5)}
     settled = body_vertices(engine, outcome.params)
-    for name, exchange in EXCHANGES.items():
+    for limbs, exchange in EXCHANGES.items():
         other = outcome.params.detach()
         other.body_pose = exchange(other.body_pose)
         spread = float(np.linalg.norm(body_vertices(engine, other) - settled, axis=1).max())
-        record[name.split("_")[0] + "_spread_m"] = round(spread, 4)
-        if spread > LEGS_DISTINCT:
+        record[f"{limbs}_spread_m"] = round(spread, 4)
+        if spread > LIMBS_DISTINCT:
             starts.append(other)
-            names.append(name)
+            names.append(limbs)
     for r in range(opts.polish_rounds):
         coarse = stage_part_refine(engine, [(start, None, False) for start in starts], target, opts)
         # the last round over every surface vertex (the earlier ones over every refine_vertex_stride-th), and
@@ -701,7 +701,7 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         k = int(np.argmin([j.score for j in judged]))
         if r == 0:  # the legs decided after the first round (the coarse pass alone cannot tell: realval 32, session
             # 25: the exchanged legs' coarse pass 13% behind, their refinement 1% ahead); later rounds refine the winner
-            record.update({name: names[k] == name for name in EXCHANGES},
+            record.update({f"{limbs}_exchanged": names[k] == limbs for limbs in EXCHANGES},
                           first_round_m=[round(j.score, 5) for j in judged])
         refined, judged = [refined[k]], [judged[k]]
         starts = [refined[0][0]]
