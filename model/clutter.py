@@ -12,9 +12,16 @@ geometric cues, both in the metric Y-up frame:
 
 An object that touches the person (a box at their foot) passes both; once a body is registered,
 ``solid_pieces`` finds it among what the body leaves unexplained.
+
+A single view can break the person apart too: a hand raised beside the head, its arm hidden behind it, is a
+piece 30 cm from the rest (realval partial 10 and 39: 11% and 6% of the scan). It is kept out of the network's
+input and the fit like any detached piece, but when it is a thin surface patch rather than a solid object
+(``thin_pieces``) a single view's correspondences give it the nearest body vertex instead of -1.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -22,6 +29,28 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from model.grid import nearest_labels
+
+#: metres: the spread along its thinnest principal axis from which a piece of scan is a solid object. What a
+#: fit leaves unexplained of a person, or what a single view shows of a limb apart from the body, is a patch
+#: of surface or a limb, thin across at least one axis (a forearm ~3 cm, a leg ~4 cm about its axis; a
+#: patch of back ~1 cm; the raised hands of realval partial 10 and 39: 1.1 and 1.7 cm); a box, a chair or a
+#: bag is solid (a 35 cm box: ~10 cm).
+MIN_SOLID_THICKNESS = 0.05
+
+
+def thinnest_spread(points: np.ndarray) -> float:
+    """The standard deviation (metres) of points (K, 3) along their thinnest principal axis."""
+    if len(points) < 4:
+        return 0.0
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(np.cov(np.asarray(points, np.float64).T))[0]), 0.0)))
+
+
+def linked_pieces(points: np.ndarray, link: float) -> np.ndarray:
+    """(K,) piece label of points (K, 3): connected components of the graph linking points closer than
+    ``link``."""
+    pairs = cKDTree(points).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    return connected_components(graph, directed=False)[1]
 
 
 def floor_mask(points: np.ndarray, tol: float = 0.015, max_tilt_deg: float = 15.0, min_extent: float = 0.8,
@@ -97,9 +126,7 @@ def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0
         return np.zeros(n, bool)
     step = max(1, n // max_points)
     sub = pts[::step]
-    pairs = cKDTree(sub).query_pairs(link, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(sub), len(sub)))
-    _, labels = connected_components(graph, directed=False)
+    labels = linked_pieces(sub, link)
     sizes = np.bincount(labels)
     main = int(sizes.argmax())
     small = sizes < keep_ratio * sizes.max()
@@ -113,32 +140,70 @@ def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0
     return nearest_labels(sub, sub_clutter, pts, cell=link)
 
 
+@dataclass(frozen=True)
+class SceneMasks:
+    """What :func:`find_clutter` found in a scan of N points."""
+
+    clutter: np.ndarray  # (N,) bool: not fitted: on a floor, or in a small piece apart from the person
+    thin: np.ndarray  # (N,) bool, within ``clutter``: the detached pieces that are thin surface patches
+    # (``thin_pieces``): in a single view, most likely the person's own (a hand whose arm the view hides)
+
+
+def find_clutter(points: np.ndarray) -> SceneMasks:
+    """The floor, then small disconnected pieces of what is left (``component_mask``), of points (N, 3),
+    metric Y-up frame; among those pieces, the thin ones."""
+    pts = np.asarray(points, np.float64)
+    mask = floor_mask(pts)
+    detached = np.zeros(len(pts), bool)
+    rest = np.flatnonzero(~mask)
+    if len(rest):
+        detached[rest[component_mask(pts[rest])]] = True
+    mask |= detached
+    if mask.mean() > 0.8:  # the "clutter" would be most of the scan: trust the scan instead
+        none = np.zeros(len(pts), bool)
+        return SceneMasks(none, none)
+    return SceneMasks(mask, thin_pieces(pts, detached))
+
+
 def clutter_mask(points: np.ndarray) -> np.ndarray:
     """(N,) True for points (N, 3), metric Y-up frame, judged not part of the person (floor, then small
     disconnected pieces of what is left)."""
+    return find_clutter(points).clutter
+
+
+def thin_pieces(points: np.ndarray, within: np.ndarray, link: float = 0.04, min_share: float = 0.005,
+                max_points: int = 20000) -> np.ndarray:
+    """(N,) True for points (N, 3), metres, in the pieces of ``within`` (N,) bool (linked at ``link``) that
+    hold at least ``min_share`` of all points and are thin: spread less than ``MIN_SOLID_THICKNESS`` along
+    their thinnest axis. Specks of scanner noise are smaller, boxes and chairs thicker. Found on an even
+    subsample of at most ``max_points``, every point taking the side of its nearest subsample point."""
     pts = np.asarray(points, np.float64)
-    mask = floor_mask(pts)
-    rest = np.flatnonzero(~mask)
-    if len(rest):
-        mask[rest[component_mask(pts[rest])]] = True
-    if mask.mean() > 0.8:  # the "clutter" would be most of the scan: trust the scan instead
-        return np.zeros(len(pts), bool)
-    return mask
+    out = np.zeros(len(pts), bool)
+    candidates = np.flatnonzero(within)
+    if len(candidates) < max(10, min_share * len(pts)):
+        return out
+    step = max(1, -(-len(candidates) // max_points))
+    sub = pts[candidates[::step]]
+    labels = linked_pieces(sub, link)
+    thin = np.zeros(len(sub), bool)
+    for piece in np.flatnonzero(np.bincount(labels) * step >= max(10, min_share * len(pts))):
+        members = labels == piece
+        thin[members] = thinnest_spread(sub[members]) < MIN_SOLID_THICKNESS
+    out[candidates] = thin if step == 1 else nearest_labels(sub, thin, pts[candidates], cell=link)
+    return out
 
 
 def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarray | None = None,
                  far: float = 0.06, link: float = 0.04, min_share: float = 0.005,
-                 min_thickness: float = 0.05, max_points: int = 20000) -> np.ndarray:
+                 min_thickness: float = MIN_SOLID_THICKNESS, max_points: int = 20000) -> np.ndarray:
     """(N,) True for scan points (N, 3), metres, in solid pieces that a registered body (V, 3) leaves
     unexplained: objects touching the person.
 
     Candidates are the points (among ``within`` (N,) bool, default all) farther than ``far`` from every body
     vertex, linked into pieces at ``link``. A piece is an object when it holds at least ``min_share`` of the
     candidates' pool (the ``within`` points) and is thick in every direction: the standard deviation of its
-    points along its thinnest principal axis is at least ``min_thickness``. What a fit leaves unexplained of
-    a person is a patch of surface or a limb, thin across at least one axis (a forearm ~3 cm, a leg ~4 cm
-    about its axis; a patch of back ~1 cm); a box, a chair or a bag is solid (a 35 cm box: ~10 cm).
-    As in ``component_mask``, the pieces are found on an even subsample of at most ``max_points`` candidates
+    points along its thinnest principal axis is at least ``min_thickness`` (``MIN_SOLID_THICKNESS``: what
+    a fit leaves unexplained of a person is thinner). As in ``component_mask``, the pieces are found on an even subsample of at most ``max_points`` candidates
     and every candidate takes the side of its nearest subsample point."""
     pts = np.asarray(points, np.float64)
     pool = np.ones(len(pts), bool) if within is None else np.asarray(within, bool)
@@ -153,13 +218,10 @@ def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarr
     step = max(1, -(-len(candidates) // max_points))
     sub = pts[candidates[::step]]
     min_points = max(10, int(min_share * pool.sum() / step))
-    pairs = cKDTree(sub).query_pairs(link, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(sub), len(sub)))
-    _, labels = connected_components(graph, directed=False)
+    labels = linked_pieces(sub, link)
     solid = np.zeros(len(sub), bool)
     for piece in np.flatnonzero(np.bincount(labels) >= min_points):
         members = labels == piece
-        thinnest = np.sqrt(max(float(np.linalg.eigvalsh(np.cov(sub[members].T))[0]), 0.0))
-        solid[members] = thinnest >= min_thickness
+        solid[members] = thinnest_spread(sub[members]) >= min_thickness
     out[candidates] = solid if step == 1 else nearest_labels(sub, solid, pts[candidates], cell=link)
     return out

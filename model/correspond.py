@@ -53,17 +53,22 @@ def clutter_threshold(vertices: np.ndarray, relative: float = 0.16) -> float:
 
 
 def scan_body_correspondences(scan_points: np.ndarray, vertices: np.ndarray, threshold: float | None = None,
-                              known_clutter: np.ndarray | None = None, touching: float = 0.02) -> Correspondences:
+                              known_clutter: np.ndarray | None = None, touching: float = 0.02,
+                              known_person: np.ndarray | None = None) -> Correspondences:
     """scan_points (N, 3) and registered body vertices (V, 3) in one frame (metres for ``touching`` and the
     confidences).
 
     A scan point is clutter (-1) when it lies farther than ``threshold`` from the body, or when it was
     found to be clutter before the fit (``known_clutter`` (N,) bool: floor, detached objects) and does not
-    touch the body (within ``touching``). Body vertices match the nearest scan point that is not clutter.
+    touch the body (within ``touching``). A point known to be the person (``known_person`` (N,) bool: a
+    piece of a single view apart from the rest) is never clutter, however far it lies: it takes its nearest
+    vertex like any other. Body vertices match the nearest scan point that is not clutter.
     Every query is chunked (``nearest``), so memory grows with N by a few bytes per point only."""
     threshold = clutter_threshold(vertices) if threshold is None else threshold
     dist, nearest_vertex = nearest(cKDTree(vertices), scan_points)
     clutter = dist > threshold
+    if known_person is not None:
+        clutter &= ~np.asarray(known_person, bool)
     doubtful = np.zeros(len(scan_points), bool)  # found to be clutter before the fit, kept as it touches the body
     if known_clutter is not None:
         known = np.asarray(known_clutter, bool)

@@ -49,7 +49,7 @@ def evaluate_kind(engine: Engine, kind: str, num_scans: int, seed: int) -> dict:
     for body in bodies:
         scan = make_scan(body, scan_opts, rng)
         t0 = time.perf_counter()
-        body_mask, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), opts)
+        body_mask, _, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), opts)
         pts = stage_working_points(norm.apply(scan.points[body_mask]))
         gt_template = body.vertices[tpl.indices]
         yaw = stage_orient(engine, pts, norm, opts)[0][1]

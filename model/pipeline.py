@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from model.body_model import BodyModel, body_model_path, load_body_model
 from model.body_transfer import OutputModel, load_template_map
 from model.checkpoint import Checkpoint, CheckpointMismatch, load_checkpoint
-from model.clutter import clutter_mask, solid_pieces
+from model.clutter import find_clutter, solid_pieces
 from model.correspond import Correspondences, registration_quality, scan_body_correspondences
 from model.errors import ScanError
 from model.fitting import BodyParams, fit_to_points_batch, refine_chamfer_batch, refine_detail
@@ -206,12 +206,25 @@ def stage_working_points(points: np.ndarray, faces: np.ndarray | None = None, ma
     return pts
 
 
-def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarray, Normalization]:
-    """(N,) mask of the scan points that are the person (not floor or detached clutter, ``clutter_mask``)
-    and the normalisation of those points alone: a floor must not set the person's size for the network."""
+def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarray, np.ndarray, Normalization]:
+    """(N,) mask of the scan points that are the person (not floor or detached clutter, ``find_clutter``),
+    (N,) mask of the detached pieces that are thin surface patches (outside the first: in a single view,
+    the person's own; ``person_apart``) and the normalisation of the person's points alone: a floor must not
+    set the person's size for the network."""
     _, norm = normalize(scan.points, opts.up, opts.units)
-    body = ~clutter_mask(norm.to_metres_frame(scan.points))
-    return body, (norm if body.all() else person_normalization(scan, body, opts))
+    scene = find_clutter(norm.to_metres_frame(scan.points))
+    body = ~scene.clutter
+    return body, scene.thin, (norm if body.all() else person_normalization(scan, body, opts))
+
+
+def person_apart(thin_pieces: np.ndarray, kind: str) -> np.ndarray:
+    """(N,) the scan points outside the fit that are still the person's: in a single view (``kind``
+    "partial") the thin detached pieces (a hand raised beside the head, its arm hidden behind it), which
+    take their nearest body vertex instead of -1 (realval partial: 11.55 -> 10.93 cm, shapes 10 and 39
+    20.3 -> 12.3 and 22.0 -> 14.1); elsewhere none (a thin piece apart from a whole person is not theirs).
+    They stay out of the network's input and the fit: let in, the fit reached them with the wrong arm
+    (partial 39 22.0 -> 32.7)."""
+    return thin_pieces if kind == "partial" else np.zeros_like(thin_pieces)
 
 
 def person_normalization(scan: Scan, body_mask: np.ndarray, opts: RegistrationOptions) -> Normalization:
@@ -800,7 +813,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         timings[name] = round(time.perf_counter() - t0, 3)
         return value
 
-    body_mask, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
+    body_mask, thin_pieces, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
     metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
     asked = opts
     outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress)
@@ -829,8 +842,10 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     metrics.update(outcome.info)
     params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
     verts_metric = registered_vertices(engine, params, displacements)
-    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(scan_metric, verts_metric,
-                                                                        known_clutter=~body_mask))
+    apart = person_apart(thin_pieces, opts.kind)
+    metrics["person_apart_fraction"] = round(float(apart.mean()), 5)
+    corr = timed("correspond", 0.90, lambda: scan_body_correspondences(
+        scan_metric, verts_metric, known_clutter=~body_mask & ~apart, known_person=apart))
     metrics["clutter_fraction"] = float((corr.scan_to_template < 0).mean())
     metrics["clutter_threshold_m"] = corr.clutter_threshold
     metrics["quality"] = registration_quality(scan_metric, verts_metric, corr)

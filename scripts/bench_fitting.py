@@ -161,7 +161,7 @@ def screening_targets(body, rng, yaws=8):
 
     engine = load_engine(device="cpu")
     scan = make_scan(body, ScanOptions(num_points=8000, noise=0.002), rng)
-    mask, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), RegistrationOptions())
+    mask, _, norm = stage_isolate_body(Scan(scan.points.astype(np.float64), None, None, "npy"), RegistrationOptions())
     pts = stage_working_points(norm.apply(scan.points[mask]))
     sub = pts[:: max(1, len(pts) // 2000)]
     net, turns, targets = engine.checkpoint.network, np.arange(yaws) * (2 * np.pi / yaws), []

@@ -4,7 +4,8 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from model.clutter import clutter_mask, component_mask, floor_mask, solid_pieces
+from model.clutter import (MIN_SOLID_THICKNESS, clutter_mask, component_mask, find_clutter, floor_mask, solid_pieces,
+                          thinnest_spread)
 from model.synthetic import ScanOptions, make_bodies, make_scan
 
 
@@ -88,3 +89,60 @@ def test_a_limb_the_fit_left_elsewhere_is_not_taken_for_an_object(body_model):
     far = cKDTree(body).query(scan)[0] > 0.06
     assert far.mean() > 0.05  # much of the scan is left unexplained
     assert not solid_pieces(scan, body).any()
+
+
+def _front_view(points: np.ndarray, cell: float = 0.015, depth: float = 0.03) -> np.ndarray:
+    """The points an orthographic camera on +Z sees: within ``depth`` of the nearest in their pixel."""
+    key = np.floor(points[:, :2] / cell).astype(np.int64) @ np.array([100003, 1])
+    front = np.full(key.max() - key.min() + 1, -np.inf)
+    np.maximum.at(front, key - key.min(), points[:, 2])
+    return points[points[:, 2] >= front[key - key.min()] - depth]
+
+
+def _hand_apart_scene(body_model, rng):
+    """A person seen from the front with the left arm out, its forearm hidden (the hand a piece apart),
+    and a solid box beside them: (points (N, 3), number of person points, hand mask over them)."""
+    import torch
+    import trimesh
+
+    pose = torch.zeros(1, 69)
+    pose[0, 15 * 3 + 2] = 0.8  # the left arm out to the side
+    verts = _posed(body_model, pose)
+    mesh = trimesh.Trimesh(verts, body_model.faces, process=False)
+    surface, face = trimesh.sample.sample_surface(mesh, 40000, seed=1)
+    w = body_model.smpl.lbs_weights.detach().numpy()[body_model.faces[face, 0]]
+    hidden = w[:, 18] > 0.4  # the forearm, as if something in front of it hid it from the camera
+    hand = (w[:, 20] + w[:, 22] > 0.5) & ~hidden
+    person = _front_view(surface[~hidden])
+    hand_pts = _front_view(surface[hand])
+    box = rng.uniform(0, 0.35, (1500, 3)) + [verts[:, 0].min() - 0.6, verts[:, 1].min(), -0.2]
+    pts = np.concatenate([person, box])
+    is_hand = cKDTree(hand_pts).query(person)[0] < 1e-9
+    return pts, len(person), is_hand
+
+
+def test_a_hand_seen_apart_from_its_arm_is_a_thin_piece_and_a_box_is_not(body_model, rng):
+    pts, n, is_hand = _hand_apart_scene(body_model, rng)
+    person, box = pts[:n], pts[n:]
+    found = find_clutter(pts)
+    assert is_hand.mean() > 0.005
+    # both are apart from the person's piece; the hand is thin (a patch of surface), the box solid
+    assert found.clutter[:n][is_hand].all() and found.clutter[n:].all()
+    assert found.thin[:n][is_hand].mean() > 0.95 and not found.thin[n:].any()
+    assert not found.thin[:n][~is_hand].any() and found.clutter[:n][~is_hand].mean() < 0.01
+    assert thinnest_spread(box) > MIN_SOLID_THICKNESS > thinnest_spread(person[is_hand])
+
+
+def test_a_single_view_keeps_a_hand_seen_apart_as_the_persons_and_the_box_as_clutter(engine, body_model, rng):
+    from model.pipeline import RegistrationOptions, register_scan
+    from model.scan_io import Scan
+
+    pts, n, is_hand = _hand_apart_scene(body_model, rng)
+    quick = dict(screen_yaws=4, max_retries=0, tilt_retry=False, limb_search=False)
+    reg = register_scan(engine, Scan(points=pts, faces=None, normals=None, file_type="ply"),
+                        RegistrationOptions(**quick))
+    labels = reg.correspondences.scan_to_template
+    assert reg.metrics["scan_kind"] == "partial"
+    assert reg.metrics["person_apart_fraction"] >= 0.9 * is_hand.sum() / len(pts)
+    assert (labels[:n][is_hand] >= 0).all() and (labels[:n] >= 0).mean() > 0.99  # before: the hand was -1
+    assert (labels[n:] < 0).all()

@@ -85,3 +85,18 @@ def test_a_limb_the_fit_left_off_the_scan_keeps_its_points_and_lowers_the_covera
     assert off.sum() > 10 and (corr.scan_to_template[off] >= 0).all()
     quality = registration_quality(scan.points, verts, corr)
     assert quality["labelled_clutter"] < 0.005 and quality["scan_within_2cm"] < 1.0 - 0.5 * off.mean()
+
+
+def test_points_known_to_be_the_person_take_their_nearest_vertex_however_far(body_model, rng):
+    body = make_bodies(body_model, 1, rng)[0]
+    scan = make_scan(body, ScanOptions(num_points=3000, noise=0.0), rng)
+    moved = scan.points.copy()
+    moved[:150] += [0.0, 2.5, 0.0]  # far above the head: past the distance threshold
+    person = np.zeros(len(moved), bool)
+    person[:150] = True
+    assert (scan_body_correspondences(moved, body.vertices).scan_to_template[:150] == -1).all()
+    corr = scan_body_correspondences(moved, body.vertices, known_clutter=np.zeros(len(moved), bool),
+                                     known_person=person)
+    from scipy.spatial import cKDTree
+    assert (corr.scan_to_template[:150] == cKDTree(body.vertices).query(moved[:150])[1]).all()
+    assert (corr.scan_to_template[150:] >= 0).mean() > 0.99
