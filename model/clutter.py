@@ -84,7 +84,11 @@ def floor_mask(points: np.ndarray, tol: float = 0.015, max_tilt_deg: float = 15.
         if normal[1] >= cos_tilt:
             candidates.append((normal, a))
     counts = [int((np.abs((low - a) @ normal) <= tol).sum()) for normal, a in candidates]
-    for i in np.argsort(counts)[::-1][:5]:  # the best-supported planes that pass as a floor
+    # The level plane first, then the best-supported planes: a plane a few degrees off through the feet and
+    # part of the floor outnumbers the floor itself, then fails as one (2-15% of the scan under it), and the
+    # level floor was not among the five tried (realval clutter 8 and 32: no floor found, 6% of a body's
+    # vertices then matched floor points left beside the feet)
+    for i in [0] + [j for j in np.argsort(counts)[::-1][:5] if j != 0]:
         normal, a = candidates[i]
         height = (pts - a) @ normal
         if _is_floor(pts, height, normal, tol, min_extent, min_share, min_fill):

@@ -146,3 +146,21 @@ def test_a_single_view_keeps_a_hand_seen_apart_as_the_persons_and_the_box_as_clu
     assert reg.metrics["person_apart_fraction"] >= 0.9 * is_hand.sum() / len(pts)
     assert (labels[:n][is_hand] >= 0).all() and (labels[:n] >= 0).mean() > 0.99  # before: the hand was -1
     assert (labels[n:] < 0).all()
+
+
+def test_a_floor_a_small_share_of_a_dense_scan_is_found_under_every_person(body_model):
+    # 3000 floor points under a 60,000-point person (realval clutter 8 and 32: a dense mesh on a floor):
+    # a plane a few degrees off through the feet and part of the floor outnumbers the level floor and fails
+    # as a floor; the level plane must still be tried (it was not on 2 of these 12 people)
+    missed = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        body = make_bodies(body_model, 1, rng, split="eval")[0]
+        person = make_scan(body, ScanOptions(num_points=60000, noise=0.0), rng).points.astype(np.float64)
+        lo = person.min(0)
+        g = rng.uniform(-1, 1, (3000, 2))
+        floor = np.stack([g[:, 0] + person[:, 0].mean(), np.full(3000, lo[1] - 0.01), g[:, 1] + person[:, 2].mean()], 1)
+        mask = floor_mask(np.concatenate([person, floor]))
+        if not (mask[len(person):].all() and mask[:len(person)].mean() < 0.01):
+            missed.append(seed)
+    assert not missed
