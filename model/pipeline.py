@@ -135,7 +135,7 @@ class RegistrationOptions:
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
     tilt_margin: float = 0.2  # a tilted orientation replaces an upright one only where its body lies better on the
     # scan by more than this share (``replaces``): the scan's stated up is the prior
-    tilt_tie: float = 0.03  # tilted candidates whose fitted bodies lie within this share of the best one's score
+    tilt_tie: float = 0.1  # tilted candidates whose fitted bodies lie within this share of the best one's score
     # all get the coarse passes, which choose (``tied_with_best``)
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
     # not for a single view)
@@ -934,10 +934,12 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         metrics["tilted_candidates"] = [{"yaw": round(est.yaw, 3), "tilt": est.tilt, "fit_surface_m": round(score, 5)}
                                         for score, est in ranked]
         # fitted bodies that lie within ``tilt_tie`` of the best are a tie the fit cannot break (realval 32 with
-        # another field: the right tilt's fit 0.4% behind a wrong one; as clutter, 1.3% behind): each gets the
-        # coarse passes, which decide
-        tied = tied_with_best(ranked, opts.tilt_tie)
-        outcome = better_of(outcome, tied)
+        # another field: the right tilt's fit 0.4% behind a wrong one; as clutter, 1.3% behind, and 9% behind
+        # once 30 of its 56,000 points fell to the floor: the fit's ranking of tilts is that fragile). Nor can
+        # the coarse passes (realval points 32: they chose the tilt that refined 11% better than upright over
+        # the one that refined over 20% better): each tied tilt is refined in turn, the better kept
+        for est in tied_with_best(ranked, opts.tilt_tie):
+            outcome = better_of(outcome, [est])
         righted = righted_tilt(engine, outcome, opts.righting_angle)
         if righted is not None:
             # the body found stands between the tilts tried: estimate once more with its spine stood up (the

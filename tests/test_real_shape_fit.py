@@ -207,7 +207,9 @@ def test_tilted_candidates_within_the_tie_of_the_best_are_all_kept_in_rank_order
     assert tied_with_best(ranked, 0.01) == ["a"]
     assert tied_with_best(ranked, 0.0) == ["a"]
     assert tied_with_best(ranked, 0.5) == ["a", "b", "c", "d"]
-    assert RegistrationOptions().tilt_tie == 0.03
+    # the same scan with its floor found: the right tilt (b) 9.4% behind
+    assert tied_with_best([(0.1362, "a"), (0.1491, "b"), (0.1832, "c"), (0.1933, "d")], 0.1) == ["a", "b"]
+    assert RegistrationOptions().tilt_tie == 0.1
 
 
 def test_a_tilted_retry_replaces_an_upright_registration_only_by_the_margin():
