@@ -207,8 +207,9 @@ def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarr
     vertex, linked into pieces at ``link``. A piece is an object when it holds at least ``min_share`` of the
     candidates' pool (the ``within`` points) and is thick in every direction: the standard deviation of its
     points along its thinnest principal axis is at least ``min_thickness`` (``MIN_SOLID_THICKNESS``: what
-    a fit leaves unexplained of a person is thinner). As in ``component_mask``, the pieces are found on an even subsample of at most ``max_points`` candidates
-    and every candidate takes the side of its nearest subsample point."""
+    a fit leaves unexplained of a person is thinner). As in ``component_mask``, the pieces are found on an
+    even subsample of at most ``max_points`` candidates and every candidate takes the side of its nearest
+    subsample point."""
     pts = np.asarray(points, np.float64)
     pool = np.ones(len(pts), bool) if within is None else np.asarray(within, bool)
     out = np.zeros(len(pts), bool)

@@ -132,11 +132,11 @@ class RegistrationOptions:
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
     tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
-    tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying one is refined
+    tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying are refined
     tilt_margin: float = 0.2  # a tilted orientation replaces an upright one only where its body lies better on the
     # scan by more than this share (``replaces``): the scan's stated up is the prior
     tilt_tie: float = 0.1  # tilted candidates whose fitted bodies lie within this share of the best one's score
-    # all get the coarse passes, which choose (``tied_with_best``)
+    # are each refined in turn, the better kept (``tied_with_best``, ``replaces``)
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
     # not for a single view)
     righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
@@ -217,14 +217,14 @@ def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarra
     return body, scene.thin, (norm if body.all() else person_normalization(scan, body, opts))
 
 
-def person_apart(thin_pieces: np.ndarray, kind: str) -> np.ndarray:
+def person_apart(thin: np.ndarray, kind: str) -> np.ndarray:
     """(N,) the scan points outside the fit that are still the person's: in a single view (``kind``
     "partial") the thin detached pieces (a hand raised beside the head, its arm hidden behind it), which
-    take their nearest body vertex instead of -1 (realval partial: 11.55 -> 10.93 cm, shapes 10 and 39
+    take their nearest body vertex instead of -1 (realval partial: 11.55 -> 10.96 cm, shapes 10 and 39
     20.3 -> 12.3 and 22.0 -> 14.1); elsewhere none (a thin piece apart from a whole person is not theirs).
     They stay out of the network's input and the fit: let in, the fit reached them with the wrong arm
     (partial 39 22.0 -> 32.7)."""
-    return thin_pieces if kind == "partial" else np.zeros_like(thin_pieces)
+    return thin if kind == "partial" else np.zeros_like(thin)
 
 
 def person_normalization(scan: Scan, body_mask: np.ndarray, opts: RegistrationOptions) -> Normalization:
@@ -813,7 +813,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
         timings[name] = round(time.perf_counter() - t0, 3)
         return value
 
-    body_mask, thin_pieces, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
+    body_mask, thin, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
     metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
     asked = opts
     outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress)
@@ -842,7 +842,7 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     metrics.update(outcome.info)
     params, displacements, template_metric = outcome.params, outcome.displacements, outcome.template_metric
     verts_metric = registered_vertices(engine, params, displacements)
-    apart = person_apart(thin_pieces, opts.kind)
+    apart = person_apart(thin, opts.kind)
     metrics["person_apart_fraction"] = round(float(apart.mean()), 5)
     corr = timed("correspond", 0.90, lambda: scan_body_correspondences(
         scan_metric, verts_metric, known_clutter=~body_mask & ~apart, known_person=apart))
