@@ -58,15 +58,18 @@ def tilt_matrix(tilt: str) -> np.ndarray:
     raise ValueError(f"unknown tilt {tilt!r}: one of {sorted(TILTS)} or 'up(x,y,z)'")
 
 
-def principal_tilts(points: np.ndarray, min_angle: float = np.radians(20.0)) -> list[str]:
+def principal_tilts(points: np.ndarray, min_angle: float = np.radians(20.0), upward_only: bool = False) -> list[str]:
     """The two tilts (``tilt_towards``, one per sign) standing up the scan's principal axis, the direction of
     most spread of ``points`` (N, 3): a person lying, leaping or diving is longest from head to feet. None
-    (``[]``) where that axis lies within ``min_angle`` (radians) of a named tilt's, which stands it up already."""
+    (``[]``) where that axis lies within ``min_angle`` (radians) of a named tilt's, which stands it up already.
+    ``upward_only``: only the one whose head end points up the scan (+Y, the user's up), not upside down."""
     centred = np.asarray(points, np.float64) - np.mean(points, axis=0)
     axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
     named = np.array(list(TILT_AXES.values()))
     if np.max(np.abs(named @ axis)) >= np.cos(min_angle):
         return []
+    if upward_only:
+        return [tilt_towards(axis if axis[1] >= 0 else -axis)]
     return [tilt_towards(axis), tilt_towards(-axis)]
 
 

@@ -138,7 +138,7 @@ class RegistrationOptions:
     tilt_tie: float = 0.1  # tilted candidates whose fitted bodies lie within this share of the best one's score
     # are each refined in turn, the better kept (``tied_with_best``, ``replaces``)
     principal_tilts: bool = True  # the tilted retry also stands the scan's principal axis up (``principal_tilts``;
-    # not for a single view)
+    # for a single view only the way nearer the user's up)
     righting_angle: float = 0.26  # after the tilted retry: where the body's spine lies more than this (radians) from
     # the scan direction its estimate stood up, also try the scan stood up along the spine (``righted_tilt``; pi: never)
     polish_rounds: int = 3  # more refinement rounds for the body chosen, and for it with its legs or arms exchanged
@@ -919,13 +919,14 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         tilted = sorted((r, y, t) for t in TILTS if t != "upright"
                         for r, y in stage_orient(engine, pts_norm, norm, opts, tilt=t, yaws=half))
         candidates = [(y, t) for _, y, t in tilted[:max(1, opts.tilt_candidates)]]
-        if opts.principal_tilts and opts.kind != "partial":
+        if opts.principal_tilts:
             # a person lying between the named tilts' axes: their principal axis stood up, each way, with the
             # best-screened yaw; candidates beside the named ones, not ranked against them by the screening.
-            # Not for a single view: a view's fitted bodies told head from feet wrongly (realval partial 32,
-            # a leap: 48.1 -> 72.5 cm per shape; partial 11.76 -> 13.67 cm with them, 10 21.5 -> 18.9)
+            # A single view's fitted bodies tell head from feet wrongly (realval partial 32, a leap, stood head
+            # down: 45.5 -> 71.7 cm per shape), so there only the way nearer the user's up (partial 10, a kick,
+            # 12.3 -> 5.2; partial 10.96 -> 10.29 cm, no other shape changed)
             candidates += [(stage_orient(engine, pts_norm, norm, opts, tilt=t, yaws=half)[0][1], t)
-                           for t in principal_tilts(pts_norm)]
+                           for t in principal_tilts(pts_norm, upward_only=opts.kind == "partial")]
         timings["orient_tilted"] = round(time.perf_counter() - t0, 3)
         t0 = time.perf_counter()
         ranked = stage_rank_by_fit(engine, [stage_estimate(engine, pts_norm, y, opts, t) for y, t in candidates],

@@ -361,6 +361,11 @@ def test_principal_tilts_stand_the_longest_axis_up_both_ways_unless_a_named_tilt
     assert len(tilts) == 2
     ups = [scan_up(orientation_matrix(0.3, t)) for t in tilts]
     assert abs(ups[0] @ axis) > 0.99 and ups[0] @ ups[1] < -0.999
+    # a single view's: only the way whose head end points up the scan (the axis has +0.3 in Y)
+    (upward,) = principal_tilts(diagonal, upward_only=True)
+    assert scan_up(orientation_matrix(0.0, upward)) @ axis > 0.99
+    (upward,) = principal_tilts(diagonal * [1, -1, 1], upward_only=True)  # the same body the other way up
+    assert scan_up(orientation_matrix(0.0, upward))[1] > 0
     for t in tilts:  # each a rotation that takes its direction onto +Y
         rot = orientation_matrix(0.0, t)
         np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
