@@ -218,12 +218,13 @@ def stage_isolate_body(scan: Scan, opts: RegistrationOptions) -> tuple[np.ndarra
 
 
 def person_apart(thin: np.ndarray, kind: str) -> np.ndarray:
-    """(N,) the scan points outside the fit that are still the person's: in a single view (``kind``
-    "partial") the thin detached pieces (a hand raised beside the head, its arm hidden behind it), which
-    take their nearest body vertex instead of -1 (realval partial: 11.55 -> 10.96 cm, shapes 10 and 39
-    20.3 -> 12.3 and 22.0 -> 14.1); elsewhere none (a thin piece apart from a whole person is not theirs).
-    They stay out of the network's input and the fit: let in, the fit reached them with the wrong arm
-    (partial 39 22.0 -> 32.7)."""
+    """(N,) the scan points outside the network's input that are still the person's: in a single view
+    (``kind`` "partial") the thin detached pieces (a hand raised beside the head, its arm hidden behind it),
+    which take their nearest body vertex instead of -1 (realval partial: 11.55 -> 10.96 cm, shapes 10 and 39
+    20.3 -> 12.3 and 22.0 -> 14.1) and join the points fitted after the network (with the upward principal
+    tilt: 10.29 -> 9.67, 39 14.1 -> 8.1); elsewhere none (a thin piece apart from a whole person is not
+    theirs). The network never sees them: let in there too, its votes put the wrong arm on them (partial 39
+    22.0 -> 32.7)."""
     return thin if kind == "partial" else np.zeros_like(thin)
 
 
@@ -410,13 +411,18 @@ def stage_rank_by_fit(engine: Engine, estimates: list[TemplateEstimate], norm: N
     return sorted(ranked, key=lambda r: r[0])
 
 
-def scan_part_labels(engine: Engine, est: TemplateEstimate, max_offset: float) -> np.ndarray | None:
+def scan_part_labels(engine: Engine, est: TemplateEstimate, max_offset: float, num_points: int | None = None
+                     ) -> np.ndarray | None:
     """(M,) the body part (template segment) of each working point, -1 where the field is unsure (its smallest
-    predicted offset exceeds ``max_offset``, normalised units); None without per-point labels."""
+    predicted offset exceeds ``max_offset``, normalised units); None without per-point labels. With
+    ``num_points`` > M, -1 for the points fitted after the working points (pieces the network never saw)."""
     if est.point_labels is None:
         return None
     parts = engine.checkpoint.template.segments[est.point_labels]
-    return np.where(est.point_offsets <= max_offset, parts, -1)
+    labels = np.where(est.point_offsets <= max_offset, parts, -1)
+    if num_points is not None and num_points > len(labels):
+        labels = np.concatenate([labels, np.full(num_points - len(labels), -1, labels.dtype)])
+    return labels
 
 
 def refinement_points(work_metric: np.ndarray, labels: np.ndarray | None, opts: RegistrationOptions
@@ -588,7 +594,8 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     t1 = time.perf_counter()
     timings["fit"] = round(timings.get("fit", 0.0) + t1 - t0, 3)
     target, _ = refinement_points(work_metric, None, opts)
-    labels_all = [refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset), opts)[1]
+    labels_all = [refinement_points(work_metric, scan_part_labels(engine, est, opts.label_max_offset,
+                                                                  len(work_metric)), opts)[1]
                   for est in estimates]
     tried_all: list[list[tuple]] = [[] for _ in estimates]
 
@@ -816,7 +823,8 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     body_mask, thin, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
     metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
     asked = opts
-    outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress)
+    outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress,
+                                    thin=thin)
     scan_metric = norm.to_metres_frame(scan.points)
     if opts.object_pass and not body_mask.all() and opts.kind != "partial":
         # The scan is a scene (a floor or objects were found before the fit): an object touching the person
@@ -858,21 +866,27 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
 
 def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Normalization,
                     opts: RegistrationOptions, timed: Callable, timings: dict, metrics: dict,
-                    progress: Progress, orientation: list[tuple[float, str]] | None = None
-                    ) -> tuple[FitOutcome, RegistrationOptions]:
+                    progress: Progress, orientation: list[tuple[float, str]] | None = None,
+                    thin: np.ndarray | None = None) -> tuple[FitOutcome, RegistrationOptions]:
     """The body fitted and refined to the scan's person points (``body_mask`` (N,), normalised by ``norm``):
     working points, scan kind, orientation screening, NF-ICP estimates, fit and refinement, and the retries
     of a poor fit (another yaw, then the scan laid on its side). Returns the outcome and the options with the
     scan kind resolved. ``timed(name, frac, fn)`` times a stage into ``timings``; ``metrics`` gets each
     stage's figures. ``orientation`` [(yaw, tilt), ...]: estimate at those orientations only (the first
     preferred, as the screening's best), without screening or retries (orientations already weighed on the
-    same person)."""
+    same person). ``thin`` (N,): the thin pieces apart from the person (``stage_isolate_body``); for a single
+    view they join the points fitted after the network (``person_apart``), never the network's input."""
     pts_norm = timed("resample", 0.08, lambda: stage_working_points(
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
     work_metric = norm.normalized_to_metres(pts_norm)
     kind, view_axis = timed("view", 0.09, lambda: stage_scan_kind(work_metric, opts, metrics))
     opts = replace(opts, kind=kind)
+    apart = None if thin is None else person_apart(thin, kind)
+    if apart is not None and apart.any():
+        # after the working points, so the network's points are still their first len(pts_norm) rows
+        work_metric = np.concatenate([work_metric, norm.normalized_to_metres(
+            stage_working_points(norm.apply(scan.points[apart])))])
     if orientation is not None:
         ests = timed("nficp", 0.30, lambda: [stage_estimate(engine, pts_norm, yaw, opts, tilt)
                                               for yaw, tilt in orientation])

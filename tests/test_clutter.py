@@ -133,7 +133,7 @@ def test_a_hand_seen_apart_from_its_arm_is_a_thin_piece_and_a_box_is_not(body_mo
     assert thinnest_spread(box) > MIN_SOLID_THICKNESS > thinnest_spread(person[is_hand])
 
 
-def test_a_single_view_keeps_a_hand_seen_apart_as_the_persons_and_the_box_as_clutter(engine, body_model, rng):
+def test_a_single_view_fits_a_hand_seen_apart_as_the_persons_and_keeps_the_box_as_clutter(engine, body_model, rng):
     from model.pipeline import RegistrationOptions, register_scan
     from model.scan_io import Scan
 
@@ -146,6 +146,8 @@ def test_a_single_view_keeps_a_hand_seen_apart_as_the_persons_and_the_box_as_clu
     assert reg.metrics["person_apart_fraction"] >= 0.9 * is_hand.sum() / len(pts)
     assert (labels[:n][is_hand] >= 0).all() and (labels[:n] >= 0).mean() > 0.99  # before: the hand was -1
     assert (labels[n:] < 0).all()
+    # the fit reaches the hand: it fits the pieces apart after the network (20 cm off when it did not)
+    assert cKDTree(reg.vertices).query(pts[:n][is_hand])[0].mean() < 0.03
 
 
 def test_a_floor_a_small_share_of_a_dense_scan_is_found_under_every_person(body_model):
