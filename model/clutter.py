@@ -22,6 +22,7 @@ input and the fit like any detached piece, but when it is a thin surface patch r
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -144,6 +145,26 @@ def component_mask(points: np.ndarray, link: float = 0.04, keep_ratio: float = 0
     return nearest_labels(sub, sub_clutter, pts, cell=link)
 
 
+def pieces_where(points: np.ndarray, candidates: np.ndarray, pool: int, min_share: float, link: float,
+                 max_points: int, keep: Callable[[np.ndarray], bool]) -> np.ndarray:
+    """(N,) True for the ``candidates`` (indices into points (N, 3)) in pieces linked at ``link`` that hold at
+    least ``min_share`` of ``pool`` points (and 10) and that ``keep(piece_points)`` accepts. Linked on an even
+    subsample of at most ``max_points`` candidates; every candidate takes the side of its nearest subsample
+    point (``model.grid.nearest_labels``)."""
+    out = np.zeros(len(points), bool)
+    if len(candidates) < max(10, min_share * pool):
+        return out
+    step = max(1, -(-len(candidates) // max_points))
+    sub = points[candidates[::step]]
+    labels = linked_pieces(sub, link)
+    kept = np.zeros(len(sub), bool)
+    for piece in np.flatnonzero(np.bincount(labels) >= max(10, int(min_share * pool / step))):
+        members = labels == piece
+        kept[members] = keep(sub[members])
+    out[candidates] = kept if step == 1 else nearest_labels(sub, kept, points[candidates], cell=link)
+    return out
+
+
 @dataclass(frozen=True)
 class SceneMasks:
     """What :func:`find_clutter` found in a scan of N points."""
@@ -182,19 +203,8 @@ def thin_pieces(points: np.ndarray, within: np.ndarray, link: float = 0.04, min_
     their thinnest axis. Specks of scanner noise are smaller, boxes and chairs thicker. Found on an even
     subsample of at most ``max_points``, every point taking the side of its nearest subsample point."""
     pts = np.asarray(points, np.float64)
-    out = np.zeros(len(pts), bool)
-    candidates = np.flatnonzero(within)
-    if len(candidates) < max(10, min_share * len(pts)):
-        return out
-    step = max(1, -(-len(candidates) // max_points))
-    sub = pts[candidates[::step]]
-    labels = linked_pieces(sub, link)
-    thin = np.zeros(len(sub), bool)
-    for piece in np.flatnonzero(np.bincount(labels) * step >= max(10, min_share * len(pts))):
-        members = labels == piece
-        thin[members] = thinnest_spread(sub[members]) < MIN_SOLID_THICKNESS
-    out[candidates] = thin if step == 1 else nearest_labels(sub, thin, pts[candidates], cell=link)
-    return out
+    return pieces_where(pts, np.flatnonzero(within), len(pts), min_share, link, max_points,
+                        lambda piece: thinnest_spread(piece) < MIN_SOLID_THICKNESS)
 
 
 def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarray | None = None,
@@ -218,15 +228,5 @@ def solid_pieces(points: np.ndarray, body_vertices: np.ndarray, within: np.ndarr
         return out
     dist = cKDTree(np.asarray(body_vertices, np.float64)).query(pts[candidates])[0]
     candidates = candidates[dist > far]
-    if len(candidates) < max(10, min_share * pool.sum()):
-        return out
-    step = max(1, -(-len(candidates) // max_points))
-    sub = pts[candidates[::step]]
-    min_points = max(10, int(min_share * pool.sum() / step))
-    labels = linked_pieces(sub, link)
-    solid = np.zeros(len(sub), bool)
-    for piece in np.flatnonzero(np.bincount(labels) >= min_points):
-        members = labels == piece
-        solid[members] = thinnest_spread(sub[members]) >= min_thickness
-    out[candidates] = solid if step == 1 else nearest_labels(sub, solid, pts[candidates], cell=link)
-    return out
+    return pieces_where(pts, candidates, int(pool.sum()), min_share, link, max_points,
+                        lambda piece: thinnest_spread(piece) >= min_thickness)
