@@ -19,16 +19,32 @@ from model.errors import ScanError
 
 REFINEMENTS = ("none", "chamfer", "detail")
 UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
-UNITS = ("m", "cm", "mm")
+UNITS = ("auto", "m", "cm", "mm")
 KINDS = ("auto", "full", "partial", "cluttered")
 DEVICES = ("auto", "cpu", "cuda")
 NFICP_STEPS_MAX = 200
 
 #: What an unset option means: the engine runs with these, and ``result.json`` records them.
-DEFAULTS: dict[str, Any] = {"refinement": "chamfer", "up": "+y", "units": "m", "kind": "auto",
+DEFAULTS: dict[str, Any] = {"refinement": "chamfer", "up": "+y", "units": "auto", "kind": "auto",
                             "device": "auto", "nficp_steps": 20}
 #: Options the engine takes; ``device`` is not one of them: it says where a job runs (a worker's queue).
 ENGINE_OPTIONS = ("refinement", "up", "units", "kind", "nficp_steps")
+
+
+# ``units: "auto"``: the unit a scan is in, from its largest side in its own units. People and the scenes
+# around them measure 0.3 to 3 m, so a largest side up to 5 is metres, up to 500 centimetres, beyond that
+# millimetres (a capture app's mm export of a 1.8 m person measures 1,800); a scan in metres never reaches
+# the cm band, so a stated "m" and "auto" register it the same.
+AUTO_UNIT_BANDS = ((5.0, "m"), (500.0, "cm"))
+
+
+def units_for_extent(extent: float) -> str:
+    """The unit ``units: "auto"`` takes for a scan whose largest bounding-box side is ``extent`` (its own
+    units): ``"m"``, ``"cm"`` or ``"mm"`` (``AUTO_UNIT_BANDS``)."""
+    for most, unit in AUTO_UNIT_BANDS:
+        if extent <= most:
+            return unit
+    return "mm"
 
 
 def canonical(value: Any) -> Any:
@@ -56,7 +72,9 @@ class JobOptions(BaseModel):
         "(default chamfer).")
     up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = Field(
         None, description="Scan up axis (default +y; case-insensitive, a bare axis such as 'z' means '+z').")
-    units: Literal["m", "cm", "mm"] | None = Field(None, description="Units of the scan's coordinates (default m).")
+    units: Literal["auto", "m", "cm", "mm"] | None = Field(
+        None, description="Units of the scan's coordinates; auto (the default): metres unless the scan's largest "
+        "side is over 5 units (then cm), or over 500 (then mm): a person is 0.3 to 3 m (model.options.units_for_extent).")
     kind: Literal["auto", "full", "partial", "cluttered"] | None = Field(
         None, description="full scan, single-view partial scan, or scan with clutter/outliers; auto: full, or "
         "partial when the scan is seen from one side only (model.views; default auto).")

@@ -117,7 +117,7 @@ def result_document(engine: Engine, reg: Registration, scan_path: Path, scan: Sc
         "checkpoint_id": engine.checkpoint_id,
         "input": {"file": scan_path.name, "file_type": scan.file_type, "num_points": int(len(scan.points)),
                   "num_faces": int(0 if scan.faces is None else len(scan.faces))},
-        "options": options.ran(engine),
+        "options": {**options.ran(engine), "units": reg.normalization.units},  # "auto" as the unit it read
         "parameters": body.params.to_dict(),
         "joints": np.round(body.joints, 6).tolist(),  # (24, 3) SMPL joints, metric frame like the parameters
         "frame": {"description": "parameters and joints are in the metric frame: input rotated so that 'up' "

@@ -31,7 +31,7 @@ from model.nficp import (DescentResult, NFICPResult, encode_scan, nficp_refine, 
                          vote_template_points)
 from model.options import DEFAULTS, ENGINE_OPTIONS, split_options
 from model.pose_prior import PosePrior, load_pose_prior
-from model.scan_io import Normalization, Scan, normalize
+from model.scan_io import Normalization, Scan, normalize, resolve_units
 from model.limb_search import arms_exchanged, legs_exchanged, search_limbs
 from model.nearest import PointTree
 from model.orientation import TILTS, orientation_matrix, principal_tilts, scan_up, tilt_towards
@@ -809,6 +809,8 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
                   progress: Progress | None = None) -> Registration:
     """Register the body model to a loaded scan; every stage is timed."""
     opts = options if isinstance(options, RegistrationOptions) else RegistrationOptions.from_dict(options)
+    # units "auto" read once off the whole scan, so the scene's and the person's normalisations agree
+    opts = replace(opts, units=resolve_units(scan.points, opts.units))
     progress = progress or (lambda stage, frac: None)
     timings: dict[str, float] = {}
     metrics: dict = {}

@@ -31,7 +31,7 @@ import trimesh
 from trimesh.exchange import off as _tm_off
 
 from model.errors import ScanError
-from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical_up
+from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical_up, units_for_extent
 
 __all__ = [
     "SUPPORTED_TYPES",
@@ -50,6 +50,7 @@ __all__ = [
     "sniff_scan_bytes",
     "parse_up_axis",
     "parse_units",
+    "resolve_units",
     "normalize",
     "ply_bytes",
     "save_ply",
@@ -1608,11 +1609,24 @@ def parse_up_axis(s: str) -> np.ndarray:
 
 
 def parse_units(s: str) -> float:
-    """Metres per unit for ``"m"``, ``"cm"`` or ``"mm"``; anything else: ``ScanError("bad_option")``."""
+    """Metres per unit for ``"m"``, ``"cm"`` or ``"mm"``; anything else: ``ScanError("bad_option")``
+    (``"auto"`` is resolved first, by :func:`resolve_units`)."""
     key = s.strip().lower() if isinstance(s, str) else None
     if key not in UNITS:
-        raise ScanError("bad_option", f"unknown units {s!r}; use one of {', '.join(UNITS)}", 422)
+        raise ScanError("bad_option", f"unknown units {s!r}; use one of auto, {', '.join(UNITS)}", 422)
     return UNITS[key]
+
+
+def resolve_units(points: np.ndarray, units: str) -> str:
+    """``units`` as given (canonical), or for ``"auto"`` the unit the scan's largest bounding-box side (N, 3)
+    points says it is in (``model.options.units_for_extent``); non-finite points are left to the checks that
+    refuse them."""
+    key = units.strip().lower() if isinstance(units, str) else units
+    if key != "auto":
+        return key
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    return units_for_extent(float((p.max(axis=0) - p.min(axis=0)).max())) if len(p) else "m"
 
 
 @dataclass(frozen=True, eq=False)
@@ -1675,7 +1689,8 @@ class Normalization:
 
 
 def normalize(points: np.ndarray, up: str = "+y", units: str = "m") -> tuple[np.ndarray, Normalization]:
-    """Normalise (N, 3) points: up axis onto +Y, units to metres, bbox centred, largest side 1.
+    """Normalise (N, 3) points: up axis onto +Y, units to metres (``"auto"``: :func:`resolve_units`), bbox
+    centred, largest side 1.
 
     Returns the (N, 3) normalised points and the :class:`Normalization` that produced them (its
     ``invert`` maps results back to the input's frame and units). Raises ``bad_option`` for an unknown
@@ -1683,8 +1698,8 @@ def normalize(points: np.ndarray, up: str = "+y", units: str = "m") -> tuple[np.
     """
     key = _canonical_up(up)
     rot = UP_AXES[key].copy()
-    unit_key = units.strip().lower() if isinstance(units, str) else units
-    unit_scale = parse_units(units)
+    unit_key = resolve_units(points, units)
+    unit_scale = parse_units(unit_key)
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ScanError("unparsable", f"points must have shape (N, 3), got {p.shape}", 422)

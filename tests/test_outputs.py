@@ -23,7 +23,8 @@ from model.scan_io import UP_AXES, save_ply
 from model.synthetic import ScanOptions, make_bodies, make_scan
 from smpl_format import write_smpl_format_model
 
-FAST = {"refinement": "detail", "up": "+z", "units": "mm", "screen_yaws": 2, "arm_restarts": False,
+# no "units": the scan is in millimetres and "auto" (the default) must read that off its size
+FAST = {"refinement": "detail", "up": "+z", "screen_yaws": 2, "arm_restarts": False,
         "chamfer_iters": 60, "part_refine_iters": 0}
 
 
@@ -71,6 +72,7 @@ def test_params_npz_through_smplx_rebuilds_registered_ply(registered):
     joints = body.joints[0, :24].detach().numpy() * p["scale"][0, 0] + p["transl"][0]
     assert np.abs(joints - p["joints"]).max() < 1e-4
     doc = json.loads((out / "result.json").read_text())
+    assert doc["options"]["units"] == doc["frame"]["units"] == "mm" and float(p["unit_scale"]) == 0.001
     assert np.allclose(doc["joints"], p["joints"], atol=1e-5) and np.allclose(doc["parameters"]["betas"],
                                                                               p["betas"].ravel())
 

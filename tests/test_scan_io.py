@@ -28,6 +28,7 @@ from model.scan_io import (
     load_scan_bytes,
     normalize,
     parse_units,
+    resolve_units,
     parse_up_axis,
     ply_bytes,
     save_ply,
@@ -603,6 +604,28 @@ def test_normalize_round_trip_every_axis_and_unit(up, units, per_m) -> None:
     again = Normalization.from_dict(json.loads(json.dumps(norm.to_dict())))
     np.testing.assert_allclose(again.invert(out), scan, atol=1e-9, rtol=0)
     assert norm.to_dict()["units"] == units and norm.to_dict()["up"] == up
+
+
+@pytest.mark.parametrize("units, per_m", [("m", 1.0), ("cm", 100.0), ("mm", 1000.0)])
+@pytest.mark.parametrize("height", [0.6, 1.05, 1.8, 2.4])  # a torso seen alone, a child, adults, a raised arm
+def test_auto_units_read_the_unit_off_a_persons_size(units, per_m, height) -> None:
+    rng = np.random.default_rng(RNG_SEED + 4)
+    body_m = rng.uniform(-0.5, 0.5, size=(500, 3)) * [0.4 * height, height, 0.2] + [0.3, 0.9, -0.2]
+    scan = (body_m @ parse_up_axis("+z")) * per_m
+    out, norm = normalize(scan, up="z", units="auto")
+    assert norm.units == units and norm.unit_scale == pytest.approx(1.0 / per_m)
+    stated, _ = normalize(scan, up="z", units=units)
+    np.testing.assert_array_equal(out, stated)
+    np.testing.assert_allclose(norm.to_metres_frame(scan), body_m, atol=1e-9)
+
+
+def test_auto_units_bands() -> None:
+    from model.options import units_for_extent
+
+    assert [units_for_extent(x) for x in (0.3, 2.9, 5.0, 5.01, 180.0, 500.0, 500.1, 1800.0)] == \
+        ["m", "m", "m", "cm", "cm", "cm", "mm", "mm"]
+    assert resolve_units(np.array([[0.0, 0, 0], [0, 1800.0, 0], [np.nan, 0, 0]]), " AUTO ") == "mm"
+    assert resolve_units(np.zeros((3, 3)), "cm") == "cm"  # a stated unit stands
 
 
 def test_normalize_refuses_degenerate() -> None:
