@@ -128,6 +128,17 @@ def aimed_candidates(rest_direction: np.ndarray, bend_axis: np.ndarray, targets:
     return _with_bends(np.array(roots).reshape(-1, 3), bend_axis, bends)
 
 
+def twisted_candidates(root_rotvec: np.ndarray, rest_direction: np.ndarray, bend_axis: np.ndarray,
+                       bends: tuple[float, ...], twists: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """The limb's bone where it is (root rotation ``root_rotvec`` (3,), parent's frame), twisted about itself
+    by ``twists`` angles around the full turn, times every bend: the plane the middle joint bends in turns with
+    the twist, so these swing the forearm (shin) round the upper arm (thigh) where it is. C = twists x bends."""
+    root = Rotation.from_rotvec(np.asarray(root_rotvec, np.float64))
+    d = root.apply(np.asarray(rest_direction, np.float64) / np.linalg.norm(rest_direction))
+    roots = [(Rotation.from_rotvec(t * d) * root).as_rotvec() for t in np.arange(twists) * 2 * np.pi / twists]
+    return _with_bends(np.array(roots), bend_axis, bends)
+
+
 def directions_to_unexplained(root: np.ndarray, reach: float, scan: np.ndarray, rest_distance: np.ndarray,
                               count: int = 3, unexplained: float = 0.08, min_points: int = 10,
                               link: float = 0.05) -> np.ndarray:
@@ -266,13 +277,14 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
                  vertex_stride: int = 4, max_scan_points: int = 2000, cap: float = 0.3,
                  local_steps: tuple[float, ...] = (0.25, 0.12, 0.06), polish: int = 4,
                  min_separation: float = 0.6, min_gain: float = 0.002, open_distance: float = 0.03,
-                 seed: int = 0) -> tuple[BodyParams, dict]:
+                 twists: int = 0, seed: int = 0) -> tuple[BodyParams, dict]:
     """Greedy discrete search: for each limb in turn, the root/middle joint rotations under which the limb
     best explains the scan (N, 3), metres (``limb_score``; the limb's own term is measured against the scan
     points more than ``open_distance`` from the rest of the body). Candidates: the current ones, the grid
     (``limb_candidates``, at each of the limb's ``bends`` unless ``bends`` is given) and the bone aimed at the
     scan points the rest of the body leaves unexplained
-    (``directions_to_unexplained``, ``aimed_candidates``). The ``polish`` best whose root rotations are at
+    (``directions_to_unexplained``, ``aimed_candidates``), and with ``twists`` the bone where it is, twisted about
+    itself that many ways (``twisted_candidates``; the best twist at each bend is polished). The ``polish`` best whose root rotations are at
     least ``min_separation`` radians apart (``distinct_best``) and the best of each aimed direction are
     polished by a pattern search; the best of those that lower the mean scan -> body distance by
     ``min_gain`` metres or more (where the direction uses it) is kept; a limb that cannot gain that much
@@ -360,15 +372,24 @@ def search_limbs(body_model: BodyModel, params: BodyParams, scan_points: torch.T
         grid_root, grid_middle = limb_candidates(rest_dir, axis, directions, limb_bends)
         aimed_root, aimed_middle = aimed_candidates(rest_dir, axis, to_parent.apply(seen), limb_bends) if len(seen) \
             else (np.zeros((0, 3)), np.zeros((0, 3)))
-        root_rv, middle_rv = np.concatenate([grid_root, aimed_root]), np.concatenate([grid_middle, aimed_middle])
+        twist_root, twist_middle = twisted_candidates(best.body_pose[0, r:r + 3].cpu().numpy(), rest_dir, axis,
+                                                      limb_bends, twists) if twists else (np.zeros((0, 3)),) * 2
+        root_rv = np.concatenate([grid_root, twist_root, aimed_root])
+        middle_rv = np.concatenate([grid_middle, twist_middle, aimed_middle])
         poses, scores = scored(root_rv, middle_rv, best.body_pose)
         start_score = float(scores[0])
         tops = distinct_best(scores[1:], root_rv, polish, min_separation) + 1  # row 0 of poses is the start
         # the best twist and bend of each direction towards the scan's unexplained points is polished too,
         # however it ranks: a limb there is what the scan shows
         per_aim = len(TWISTS) * len(limb_bends)
-        aimed = scores[1 + len(grid_root):].reshape(-1, per_aim)
-        tops = np.union1d(tops, 1 + len(grid_root) + np.arange(len(aimed)) * per_aim + aimed.argmin(1))
+        first_aimed = 1 + len(grid_root) + len(twist_root)
+        aimed = scores[first_aimed:].reshape(-1, per_aim)
+        tops = np.union1d(tops, first_aimed + np.arange(len(aimed)) * per_aim + aimed.argmin(1))
+        # and, at each bend, the best twist of the bone where it is
+        if twists:
+            twisted = scores[1 + len(grid_root):first_aimed].reshape(-1, len(limb_bends))
+            tops = np.union1d(tops, 1 + len(grid_root) + twisted.argmin(0) * len(limb_bends)
+                              + np.arange(len(limb_bends)))
 
         def gain(pose: torch.Tensor) -> float:
             # a limb moves to explain scan points the body leaves unexplained, not merely to sit nearer to the

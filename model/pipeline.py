@@ -144,6 +144,8 @@ class RegistrationOptions:
     polish_rounds: int = 3  # more refinement rounds for the body chosen, and for it with its legs or arms exchanged
     # (``stage_polish``; 0: none); not with refinement "none". With every working point refined, realval clean:
     # 2 rounds 3.76 / 2.92 cm, 3 3.65 / 2.86, 4 3.65 / 2.82 (~1.3 s a round)
+    polish_limb_search: bool = True  # the polish's first round also refines the settled body with its limbs searched
+    polish_limb_twists: int = 16  # ... that search also swinging each forearm (shin) round its upper arm (thigh)
     object_pass: bool = True  # in a scene (clutter found before the fit; not a single view): remove solid objects
     # the registered body leaves unexplained (``model.clutter.solid_pieces``) and register again
 
@@ -635,7 +637,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         limb_starts = []
         for base_name in names:
             searched, search_info = search_limbs(engine.body_model, bases[base_name],
-                                                 target.to(engine.device), KINDS[opts.kind])
+                                                 target.to(engine.device), KINDS[opts.kind], twists=0)
             if search_info["moved"]:
                 # placed by distances alone, so only the label-free pass (its part-constrained pass won that
                 # family on 1 realval shape of 22)
@@ -694,7 +696,10 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
     search places one leg at a time: the two bodies, given the same rounds, are told apart by their surfaces
     where nothing earlier tells (realval 32, a leap: 19.8 -> 3.9 cm per shape). Both: realval clean 5.93 / 3.82
     -> 3.90 / 2.98 cm. The arms the other way round too (session 28): realval partial 11.64 -> 11.55 cm (25, a
-    guard, 9.2 -> 8.8), clean the same, ~0.5 s a scan."""
+    guard, 9.2 -> 8.8), clean the same, ~0.5 s a scan. And (``opts.polish_limb_search``, session 30) from it with its
+    limbs searched again (``search_limbs``, each bone also twisted where it is: ``opts.polish_limb_twists``): a
+    forearm the refinements settled folded onto its upper arm where the scan's rises is swung up round it (realval
+    noisy 34, a boxer's guard: the fist by the head had been taken for the head)."""
     if opts.polish_rounds <= 0 or opts.refinement == "none":
         return outcome
     target, _ = refinement_points(work_metric, None, opts)
@@ -709,6 +714,13 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         if spread > LIMBS_DISTINCT:
             starts.append(other)
             names.append(limbs)
+    if opts.polish_limb_search:
+        searched, search_info = search_limbs(engine.body_model, outcome.params, target.to(engine.device),
+                                             KINDS[opts.kind], twists=opts.polish_limb_twists)
+        record["limbs_moved"] = search_info["moved"]
+        if search_info["moved"]:
+            starts.append(searched)
+            names.append("searched")
     for r in range(opts.polish_rounds):
         coarse = stage_part_refine(engine, [(start, None, False) for start in starts], target, opts)
         # the last round over every surface vertex (the earlier ones over every refine_vertex_stride-th), and
@@ -722,6 +734,7 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         if r == 0:  # the legs decided after the first round (the coarse pass alone cannot tell: realval 32, session
             # 25: the exchanged legs' coarse pass 13% behind, their refinement 1% ahead); later rounds refine the winner
             record.update({f"{limbs}_exchanged": names[k] == limbs for limbs in EXCHANGES},
+                          limbs_searched=names[k] == "searched",
                           first_round_m=[round(j.score, 5) for j in judged])
         refined, judged = [refined[k]], [judged[k]]
         starts = [refined[0][0]]
@@ -825,10 +838,11 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
     body_mask, thin, norm = timed("normalize", 0.05, lambda: stage_isolate_body(scan, opts))
     metrics["clutter_removed_fraction"] = round(float(1.0 - body_mask.mean()), 5)
     asked = opts
+    scene = opts.object_pass and not body_mask.all()
     outcome, opts = register_person(engine, scan, body_mask, norm, asked, timed, timings, metrics, progress,
-                                    thin=thin)
+                                    thin=thin, objects_follow=scene)
     scan_metric = norm.to_metres_frame(scan.points)
-    if opts.object_pass and not body_mask.all() and opts.kind != "partial":
+    if scene and opts.kind != "partial":
         # The scan is a scene (a floor or objects were found before the fit): an object touching the person
         # (a box at their foot, a chair) survived that, and the network and the fit took it for body. What the
         # registered body leaves unexplained and is solid, not a surface patch or a limb, is such an object:
@@ -869,7 +883,8 @@ def register_scan(engine: Engine, scan: Scan, options: dict | RegistrationOption
 def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Normalization,
                     opts: RegistrationOptions, timed: Callable, timings: dict, metrics: dict,
                     progress: Progress, orientation: list[tuple[float, str]] | None = None,
-                    thin: np.ndarray | None = None) -> tuple[FitOutcome, RegistrationOptions]:
+                    thin: np.ndarray | None = None, objects_follow: bool = False
+                    ) -> tuple[FitOutcome, RegistrationOptions]:
     """The body fitted and refined to the scan's person points (``body_mask`` (N,), normalised by ``norm``):
     working points, scan kind, orientation screening, NF-ICP estimates, fit and refinement, and the retries
     of a poor fit (another yaw, then the scan laid on its side). Returns the outcome and the options with the
@@ -877,7 +892,8 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     stage's figures. ``orientation`` [(yaw, tilt), ...]: estimate at those orientations only (the first
     preferred, as the screening's best), without screening or retries (orientations already weighed on the
     same person). ``thin`` (N,): the thin pieces apart from the person (``stage_isolate_body``); for a single
-    view they join the points fitted after the network (``person_apart``), never the network's input."""
+    view they join the points fitted after the network (``person_apart``), never the network's input.
+    ``objects_follow``: a scene whose objects this registration will find (``register_scan``'s object pass)."""
     pts_norm = timed("resample", 0.08, lambda: stage_working_points(
         norm.apply(scan.points[body_mask]), body_faces(scan, body_mask)))
     metrics["working_points"] = int(len(pts_norm))
@@ -970,7 +986,11 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         metrics["retries"] = retries
     else:
         metrics.pop("retries", None)  # a first pass's, when this is the second
-    outcome = timed("polish", 0.84, lambda: stage_polish(engine, outcome, work_metric, opts, view_axis))
+    # Before a scene's objects are taken out, the scan its body leaves unexplained is theirs: the polish's limb
+    # search would reach a limb into them, and the body found is what finds them (realval clutter 38, an arm
+    # into the box: 4.0 -> 10.8 cm per shape). The pass after them searches.
+    polish_opts = replace(opts, polish_limb_search=False) if objects_follow and kind != "partial" else opts
+    outcome = timed("polish", 0.84, lambda: stage_polish(engine, outcome, work_metric, polish_opts, view_axis))
     return outcome, opts
 
 

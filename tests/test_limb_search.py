@@ -195,3 +195,36 @@ def test_most_gain_bounds_what_any_placement_of_the_limb_explains(body_model):
     assert info["searched"] == [] and info["moved"] == []
     _, info = search_limbs(body_model, start, on_scan, "both")
     assert "right_arm" in info["searched"] and "right_arm" in info["moved"]
+
+
+def test_a_forearm_folded_the_wrong_way_round_its_upper_arm_is_swung_onto_the_scan(body_model):
+    # realval noisy 34, a boxer's guard: the upper arm held out where the scan has it, the forearm folded
+    # down onto it where the scan's rises to a fist by the head. No candidate of the grid or aimed at the open
+    # scan keeps that upper arm; the bone twisted where it is (``twisted_candidates``) swings the forearm up.
+    from scipy.spatial.transform import Rotation
+
+    from model.fitting import Skinner
+
+    truth = torch.zeros(1, 69)
+    truth[0, 48:51] = torch.tensor([0.0, 0.0, -0.9])  # right shoulder: upper arm out to the side
+    truth[0, 54:57] = torch.as_tensor(_ELBOW_AXIS[18] * 1.4, dtype=torch.float32)  # forearm bent
+    skin = Skinner(body_model, np.arange(body_model.smpl.lbs_weights.shape[0]))
+    with torch.no_grad():
+        rest = skin(torch.zeros(1, 10), torch.zeros(1, 69), torch.zeros(1, 3), torch.zeros(1, 3), torch.ones(1, 1))[1]
+    bone = (rest[0, 19] - rest[0, 17]).numpy().astype(np.float64)
+    root = Rotation.from_rotvec(truth[0, 48:51].numpy().astype(np.float64))
+    d = root.apply(bone / np.linalg.norm(bone))
+    start_pose = truth.clone()
+    start_pose[0, 48:51] = torch.as_tensor((Rotation.from_rotvec(np.pi * d) * root).as_rotvec(),
+                                           dtype=torch.float32)  # the same upper arm, the forearm swung half a turn round it
+    params = _params(truth)
+    scan = posed_vertices(body_model, params)[::3]
+    forearm = _chain_vertices(body_model, (19, 21, 23))
+    want = posed_vertices(body_model, params).numpy()[forearm]
+    errors = {}
+    for twists in (16, 0):
+        found, info = search_limbs(body_model, _params(start_pose), scan, "both", twists=twists)
+        errors[twists] = float(np.linalg.norm(posed_vertices(body_model, found).numpy()[forearm] - want, axis=1).mean())
+    start_err = np.linalg.norm(posed_vertices(body_model, _params(start_pose)).numpy()[forearm] - want, axis=1).mean()
+    # 0.9 cm with the twisted candidates; 5.1 without (the best aimed candidate moves the upper arm too)
+    assert errors[16] < 0.02 and errors[16] < 0.5 * errors[0] and errors[0] < start_err, (errors, start_err)

@@ -107,3 +107,24 @@ def test_a_body_registered_with_its_arms_the_wrong_way_round_is_polished_back(en
     assert error(out.params) < 0.02, (error(out.params), out.info)
     kept = stage_polish(engine, _outcome(engine, truth, points), points, RegistrationOptions())
     assert not kept.info["polish"]["arms_exchanged"] and error(kept.params) < 0.02, kept.info
+
+
+def test_a_forearm_folded_the_wrong_way_is_searched_onto_the_scan_by_the_polish(engine):
+    # realval noisy 34 (a boxer's guard): the registration settled with a forearm folded down onto the upper
+    # arm where the scan's rises; no refinement reaches it from there, the polish's limb search does.
+    from model.synthetic import _ELBOW_AXIS
+
+    truth = _one_arm_raised(engine)
+    truth.body_pose[0, 16 * 3:16 * 3 + 3] = torch.tensor([0.0, 0.0, -0.9])  # right upper arm out to the side
+    truth.body_pose[0, 18 * 3:18 * 3 + 3] = torch.as_tensor(_ELBOW_AXIS[18] * 1.4, dtype=torch.float32)
+    points, error = _scan_and_error(engine, truth, [19, 21, 23], seed=13)
+    folded = truth.detach()
+    folded.body_pose[0, 18 * 3:18 * 3 + 3] = torch.as_tensor(_ELBOW_AXIS[18] * 2.6, dtype=torch.float32)
+    folded.body_pose[0, 16 * 3:16 * 3 + 3] = torch.tensor([1.2, 0.0, -0.9])  # the upper arm twisted
+    assert error(folded) > 0.15
+
+    out = stage_polish(engine, _outcome(engine, folded, points), points, RegistrationOptions())
+    assert out.info["polish"]["limbs_searched"] and "right_arm" in out.info["polish"]["limbs_moved"], out.info
+    assert error(out.params) < 0.03, (error(out.params), out.info)
+    off = stage_polish(engine, _outcome(engine, folded, points), points, RegistrationOptions(polish_limb_search=False))
+    assert error(off.params) > 0.1, (error(off.params), off.info)  # without it the refinement keeps the fold
