@@ -31,11 +31,12 @@ DEFAULTS: dict[str, Any] = {"refinement": "chamfer", "up": "+y", "units": "auto"
 ENGINE_OPTIONS = ("refinement", "up", "units", "kind", "nficp_steps")
 
 
-# ``units: "auto"``: the unit a scan is in, from its largest side in its own units. People and the scenes
-# around them measure 0.3 to 3 m, so a largest side up to 5 is metres, up to 500 centimetres, beyond that
-# millimetres (a capture app's mm export of a 1.8 m person measures 1,800); a scan in metres never reaches
-# the cm band, so a stated "m" and "auto" register it the same.
-AUTO_UNIT_BANDS = ((5.0, "m"), (500.0, "cm"))
+# ``units: "auto"``: the unit a scan is in, from its largest side in its own units. A person measures 0.3 to
+# 2.5 m in any pose, a room scanned round them up to ~10 m, so a largest side up to 20 is metres (a person in cm
+# measures 30 or more), up to 500 centimetres, beyond that millimetres (a capture app's mm export of a 1.8 m
+# person measures 1,800; of a child crouching, 600 or more). A scan in metres stays in the m band, so a stated
+# "m" and "auto" register it the same.
+AUTO_UNIT_BANDS = ((20.0, "m"), (500.0, "cm"))
 
 
 def units_for_extent(extent: float) -> str:
@@ -74,7 +75,7 @@ class JobOptions(BaseModel):
         None, description="Scan up axis (default +y; case-insensitive, a bare axis such as 'z' means '+z').")
     units: Literal["auto", "m", "cm", "mm"] | None = Field(
         None, description="Units of the scan's coordinates; auto (the default): metres unless the scan's largest "
-        "side is over 5 units (then cm), or over 500 (then mm): a person is 0.3 to 3 m (model.options.units_for_extent).")
+        "side is over 20 units (then cm), or over 500 (then mm): a person is 0.3 to 2.5 m (model.options.units_for_extent).")
     kind: Literal["auto", "full", "partial", "cluttered"] | None = Field(
         None, description="full scan, single-view partial scan, or scan with clutter/outliers; auto: full, or "
         "partial when the scan is seen from one side only (model.views; default auto).")

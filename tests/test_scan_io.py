@@ -622,8 +622,8 @@ def test_auto_units_read_the_unit_off_a_persons_size(units, per_m, height) -> No
 def test_auto_units_bands() -> None:
     from model.options import units_for_extent
 
-    assert [units_for_extent(x) for x in (0.3, 2.9, 5.0, 5.01, 180.0, 500.0, 500.1, 1800.0)] == \
-        ["m", "m", "m", "cm", "cm", "cm", "mm", "mm"]
+    assert [units_for_extent(x) for x in (0.3, 2.9, 12.0, 20.0, 20.01, 180.0, 500.0, 500.1, 1800.0)] == \
+        ["m", "m", "m", "m", "cm", "cm", "cm", "mm", "mm"]  # 12 m: a room round a person, in metres
     assert resolve_units(np.array([[0.0, 0, 0], [0, 1800.0, 0], [np.nan, 0, 0]]), " AUTO ") == "mm"
     assert resolve_units(np.zeros((3, 3)), "cm") == "cm"  # a stated unit stands
 
