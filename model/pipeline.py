@@ -637,7 +637,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         limb_starts = []
         for base_name in names:
             searched, search_info = search_limbs(engine.body_model, bases[base_name],
-                                                 target.to(engine.device), KINDS[opts.kind], twists=0)
+                                                 target.to(engine.device), KINDS[opts.kind])
             if search_info["moved"]:
                 # placed by distances alone, so only the label-free pass (its part-constrained pass won that
                 # family on 1 realval shape of 22)

@@ -31,7 +31,7 @@ import trimesh
 from trimesh.exchange import off as _tm_off
 
 from model.errors import ScanError
-from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical_up, units_for_extent
+from model.options import MAX_POINTS, MAX_UPLOAD_BYTES, MIN_POINTS, canonical, canonical_up, units_for_extent
 
 __all__ = [
     "SUPPORTED_TYPES",
@@ -1621,10 +1621,10 @@ def resolve_units(points: np.ndarray, units: str) -> str:
     """``units`` as given (canonical), or for ``"auto"`` the unit the scan's largest bounding-box side (N, 3)
     points says it is in (``model.options.units_for_extent``); non-finite points are left to the checks that
     refuse them."""
-    key = units.strip().lower() if isinstance(units, str) else units
+    key = canonical(units)
     if key != "auto":
         return key
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(points, dtype=np.float64)
     p = p[np.isfinite(p).all(axis=1)]
     return units_for_extent(float((p.max(axis=0) - p.min(axis=0)).max())) if len(p) else "m"
 
@@ -1698,8 +1698,6 @@ def normalize(points: np.ndarray, up: str = "+y", units: str = "m") -> tuple[np.
     """
     key = _canonical_up(up)
     rot = UP_AXES[key].copy()
-    unit_key = resolve_units(points, units)
-    unit_scale = parse_units(unit_key)
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ScanError("unparsable", f"points must have shape (N, 3), got {p.shape}", 422)
@@ -1707,6 +1705,8 @@ def normalize(points: np.ndarray, up: str = "+y", units: str = "m") -> tuple[np.
         raise ScanError("empty", "no points to normalise", 422)
     if not np.isfinite(p).all():
         raise ScanError("non_finite", "points have NaN or infinite coordinates", 422)
+    unit_key = resolve_units(p, units)  # after the checks: "auto" is read off valid points
+    unit_scale = parse_units(unit_key)
     metres = (p @ rot.T) * unit_scale
     lo, hi = metres.min(axis=0), metres.max(axis=0)
     extent = float((hi - lo).max())

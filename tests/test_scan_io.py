@@ -626,6 +626,9 @@ def test_auto_units_bands() -> None:
         ["m", "m", "m", "m", "cm", "cm", "cm", "mm", "mm"]  # 12 m: a room round a person, in metres
     assert resolve_units(np.array([[0.0, 0, 0], [0, 1800.0, 0], [np.nan, 0, 0]]), " AUTO ") == "mm"
     assert resolve_units(np.zeros((3, 3)), "cm") == "cm"  # a stated unit stands
+    with pytest.raises(ScanError) as ei:  # the points are checked before "auto" reads them
+        normalize(np.zeros((4, 2)), units="auto")
+    assert ei.value.code == "unparsable"
 
 
 def test_normalize_refuses_degenerate() -> None:
