@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -128,9 +128,10 @@ class RegistrationOptions:
     limb_search: bool = True  # also start from the fit with each limb turned to where the scan has it
     limb_search_from: tuple[str, ...] = ("fit", "coarse")  # the fit; the coarse pass lying best on the scan
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
+    retry_reach: float = 0.96  # and the tilted retry only below this share within REACH_M (``misses_scan``)
     max_retries: int = 1  # orientations tried that way at most
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
-    tilt_retry: bool = True  # still below retry_coverage after that: also try the scan laid on its side (TILTS);
+    tilt_retry: bool = True  # still missing the scan after that (``misses_scan``): try it laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
     tilt_candidates: int = 4  # the best-screened tilted orientations estimated and fitted; the best-lying are refined
     tilt_margin: float = 0.2  # a tilted orientation replaces an upright one only where its body lies better on the
@@ -486,14 +487,24 @@ def stage_refine(engine: Engine, starts: list[BodyParams], target: torch.Tensor,
     return out
 
 
-def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float = 0.02) -> tuple[float, float]:
-    """How a body (V, 3) lies on scan points (N, 3), metres: (mean distance in the direction the scan kind
-    trusts, share of the points within ``within`` of a body vertex)."""
+# A scan point farther than this (m) from the body is one the body misses (a limb elsewhere, a wrong
+# orientation), not one it sits a little off (a garment's thickness, sensor noise).
+REACH_M = 0.05
+
+
+class SurfaceFit(NamedTuple):
+    score: float  # mean distance (m) in the direction the scan kind trusts
+    coverage: float  # share of the scan points within ``within`` (2 cm) of a body vertex
+    reach: float  # share of the scan points within REACH_M of a body vertex
+
+
+def surface_fit(verts: np.ndarray, points: np.ndarray, kind: str, within: float = 0.02) -> SurfaceFit:
+    """How a body (V, 3) lies on scan points (N, 3), metres."""
     to_body = PointTree(verts).query(points)[0]
     s2m = float(to_body.mean())
     m2s = float(PointTree(points).query(verts[::4])[0].mean())
     score = {"both": s2m + m2s, "scan_to_model": s2m, "model_to_scan": m2s}[KINDS[kind]]
-    return score, float((to_body <= within).mean())
+    return SurfaceFit(score, float((to_body <= within).mean()), float((to_body <= REACH_M).mean()))
 
 
 @dataclass(frozen=True)
@@ -501,6 +512,7 @@ class BodyScore:
     score: float  # lower is better: the surface distance, plus the silhouette overshoot for a single view
     coverage: float  # share of the scan points within 2 cm of the body
     overshoot: float | None  # the silhouette overshoot (m) for a single view, else None
+    reach: float  # share of the scan points within REACH_M of the body
 
 
 def body_score(verts: np.ndarray, points: np.ndarray, kind: str, view_axis: np.ndarray | None = None) -> BodyScore:
@@ -511,9 +523,9 @@ def body_score(verts: np.ndarray, points: np.ndarray, kind: str, view_axis: np.n
     Scan-to-model distance lets a body turned the wrong way cover the side the camera saw as well as the
     right one, but not stay inside its silhouette. Only between orientations: among one orientation's
     refinement starts the overshoot chose worse on synthetic views (2 of 6, by ~1 cm)."""
-    score, coverage = surface_fit(verts, points, kind)
+    fit = surface_fit(verts, points, kind)
     overshoot = None if view_axis is None else silhouette_overshoot(verts[::4], points, view_axis)
-    return BodyScore(score + (overshoot or 0.0), coverage, overshoot)
+    return BodyScore(fit.score + (overshoot or 0.0), fit.coverage, overshoot, fit.reach)
 
 
 @dataclass
@@ -525,6 +537,7 @@ class FitOutcome:
     info: dict
     surface_distance: float = float("inf")  # how well the final body lies on the scan (``surface_fit``)
     coverage: float = 0.0  # share of the working points within 2 cm of the final body
+    reach: float = 0.0  # share of the working points within REACH_M of the final body
     others: list[tuple[float, str]] = field(default_factory=list)  # (yaw, tilt) of the estimates it won against
 
 
@@ -606,7 +619,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
         done = stage_part_refine(engine, [(start, labels_all[e], not free) for e, _, start, free in named],
                                  target, opts)
         for (e, start_name, _, free), (params, info) in zip(named, done):
-            score, _ = surface_fit(body_vertices(engine, params), work_metric, opts.kind)
+            score = surface_fit(body_vertices(engine, params), work_metric, opts.kind).score
             tried_all[e].append((score, start_name + ("_free" if free else ""), params, info))
 
     named = []
@@ -655,7 +668,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     for (_, start_name, _, part_info), (params, displacements, ref_info) in zip(chosen, refined):
         ref_info["parts"] = part_info
         verts = registered_vertices(engine, params, displacements)
-        score, _ = surface_fit(verts, work_metric, opts.kind)
+        score = surface_fit(verts, work_metric, opts.kind).score
         scores.append({"yaw": round(est.yaw, 3), "tilt": est.tilt, "coarse_m": round(coarse_best[e], 5),
                        "start": start_name, "surface_distance_m": round(score, 5), "by_start": by_start,
                        "limb_search": search_record})
@@ -670,7 +683,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     return FitOutcome(fitted, params, displacements, norm.normalized_to_metres(est.points),
                       {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name, "fit": _json_safe(fit_info),
                        "refine": _json_safe(ref_info), "hypotheses": scores},
-                      judged.score, judged.coverage, [(x.yaw, x.tilt) for x in estimates if x is not est])
+                      judged.score, judged.coverage, judged.reach, [(x.yaw, x.tilt) for x in estimates if x is not est])
 
 
 # Legs (or arms) exchanged that move no vertex farther than this (m) are the same limbs: held symmetrically
@@ -744,7 +757,7 @@ def stage_polish(engine: Engine, outcome: FitOutcome, work_metric: np.ndarray, o
         return replace(outcome, info={**info, "polish": {**record, "kept": False}})
     params, displacements, _ = refined[0]
     return replace(outcome, params=params, displacements=displacements, surface_distance=judged[0].score,
-                   coverage=judged[0].coverage, info=info)
+                   coverage=judged[0].coverage, reach=judged[0].reach, info=info)
 
 
 # SMPL joints whose line is the body's spine as ``righted_tilt`` stands it up: the pelvis and the neck.
@@ -762,6 +775,20 @@ def righted_tilt(engine: Engine, outcome: FitOutcome, min_angle: float) -> str |
     stood = scan_up(orientation_matrix(outcome.info["yaw"], outcome.info.get("tilt", "upright")))
     angle = float(np.arccos(np.clip(spine @ stood / max(np.linalg.norm(spine), 1e-9), -1.0, 1.0)))
     return tilt_towards(spine) if angle > min_angle else None
+
+
+def misses_scan(outcome: FitOutcome, opts: RegistrationOptions) -> bool:
+    """Whether a registration leaves so much of its scan far from the body that the person may not be upright:
+    less than ``retry_coverage`` of the scan within 2 cm of the body and less than ``retry_reach`` within
+    REACH_M. The tilted retry, which costs as much again as the registration, runs only then.
+
+    Within 2 cm alone, a clothed person's upright registration (a shirt 1-3 cm off the skin) or a noisy scan's
+    (5 mm) looks as poor as one of a person lying or leaping (realval clothed and noisy: 0.63-0.79 of the
+    scan within 2 cm of right bodies, 0.97-0.99 within 5 cm); a person registered upright who is not leaves
+    a limb's worth and more of the scan beyond 5 cm (realval: 0.57-0.86 within 5 cm). A wrong yaw does not
+    (noisy 36: 0.98 within 5 cm at the wrong yaw, 7.0 against 3.6 cm), so the other-yaw retry keeps the
+    2 cm test alone."""
+    return outcome.coverage < opts.retry_coverage and outcome.reach < opts.retry_reach
 
 
 def replaces(retry: FitOutcome, outcome: FitOutcome, tilt_margin: float) -> bool:
@@ -929,7 +956,8 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
         yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
-                        "coverage": round(retry.coverage, 4), "surface_distance_m": round(retry.surface_distance, 5)})
+                        "coverage": round(retry.coverage, 4), "reach": round(retry.reach, 4),
+                        "surface_distance_m": round(retry.surface_distance, 5)})
         return retry if replaces(retry, outcome, opts.tilt_margin) else outcome
 
     while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
@@ -941,7 +969,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         progress("retry", 0.70)
         tried.append(yaw)
         outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)])
-    if outcome.coverage < opts.retry_coverage and opts.tilt_retry and opts.refinement != "none":
+    if misses_scan(outcome, opts) and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each), estimate and fit the best-ranked tilted orientations,
         # and refine the one whose fitted body lies best on the scan (and any within the margin of it).

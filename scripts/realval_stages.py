@@ -17,6 +17,15 @@ registered by ``register_scan`` with the given options. Every ordered pair is sc
 - ``fit``: the body fitted to those points (before refinement);
 - ``refine``: the final registration (what ``nficp register`` writes).
 
+``--variant clothed`` (not one of ``score.py``'s) dresses each clean scan: the points the ground truth
+places on the torso and upper arms, the hips and legs, and the feet move out along their normals by a
+garment's thickness (a shirt 1-3 cm, trousers 1-2.5, shoes 1-2, drawn per shape) plus wrinkles (plane waves
+of 8-20 cm, 4 mm sd), hands, forearms and head bare. Which body part a reference vertex lies on comes from
+registrations kept by an earlier clean run (``--parts-from``: the part of the body-model vertex nearest each
+ground-truth point, by majority over the shapes). The yaw and point order are the clean variant's.
+
+    NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py --variant clothed --parts-from runs/rv/clean
+
 For validation only: the shapes stay outside the repository, and nothing here trains on them.
 """
 
@@ -31,11 +40,18 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from model.body_model import body_model_path, load_body_model
 from model.correspond import scan_body_correspondences
 from model.pipeline import load_engine, register_scan
 from model.scan_io import Scan
 
 STAGES = ("template", "fit", "refine")
+
+# Body-model joints (SMPL layout) whose skinned vertices each garment covers.
+SHIRT = (3, 6, 9, 13, 14, 16, 17)  # spine, chest, collars, upper arms: short sleeves
+TROUSERS = (0, 1, 2, 4, 5)  # pelvis, thighs, shins
+SHOES = (7, 8, 10, 11)
+GARMENT_THICKNESS_M = {SHIRT: (0.01, 0.03), TROUSERS: (0.01, 0.025), SHOES: (0.01, 0.02)}
 
 
 def load_scorer(realval: Path):
@@ -58,6 +74,51 @@ def stage_correspondences(reg, scan_points: np.ndarray, template_indices: np.nda
     c = reg.correspondences
     out["refine"] = (c.scan_to_template, c.template_to_scan)
     return out
+
+
+def reference_parts(scorer, realval: Path, names: list[str], seed: int, kept: list[str],
+                    lbs_weights: np.ndarray) -> np.ndarray:
+    """(R,) the body part (argmax skinning joint) of each ground-truth reference vertex, voted over the
+    shapes whose clean registrations ``kept`` holds: each reference point's scan point takes the part of
+    the registered body's nearest vertex."""
+    part_of_vertex = lbs_weights.argmax(1)
+    files = {p.stem: p for folder in kept for p in Path(folder).glob("*.npz")}
+    rng = np.random.default_rng(seed)
+    votes = None
+    for k in names:
+        z = np.load(realval / f"{k}.npz")
+        v, f, gt = z["vertices"].astype(np.float64), z["faces"].astype(np.int64), z["smpl_matches"].astype(np.int64)
+        pts, _, idx = scorer.make_scan(v, f, "clean", rng)
+        if k not in files:
+            continue
+        reg = np.load(files[k])
+        scan_of_orig = np.full(len(v), -1)
+        scan_of_orig[idx] = np.arange(len(idx))
+        near = cKDTree(reg["vertices"]).query(pts[scan_of_orig[gt]])[1]
+        if votes is None:
+            votes = np.zeros((len(gt), lbs_weights.shape[1]), np.int64)
+        votes[np.arange(len(gt)), part_of_vertex[near]] += 1
+    if votes is None:
+        raise SystemExit("--parts-from holds no kept clean registration")
+    return votes.argmax(1)
+
+
+def dress(points: np.ndarray, faces: np.ndarray, parts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) a mesh scan's points moved out along their vertex normals as garments would put them.
+
+    points (N, 3), faces (F, 3), parts (N,): each point's body part (skinning joint), -1 where unknown."""
+    import trimesh
+
+    normals = trimesh.Trimesh(points, faces, process=False).vertex_normals
+    thickness = np.zeros(len(points))
+    for joints, (lo, hi) in GARMENT_THICKNESS_M.items():
+        thickness[np.isin(parts, joints)] = rng.uniform(lo, hi)
+    waves = 12
+    k = rng.standard_normal((waves, 3))
+    k *= (2 * np.pi / rng.uniform(0.08, 0.20, waves) / np.linalg.norm(k, axis=1))[:, None]
+    wrinkles = np.sin(points @ k.T + rng.uniform(0, 2 * np.pi, waves)).sum(1) * (0.004 / np.sqrt(waves / 2))
+    offset = np.where(thickness > 0, np.maximum(thickness + wrinkles, 0.0), 0.0)
+    return points + normals * offset[:, None]
 
 
 def pair_errors(a: dict, b: dict, stage: str) -> np.ndarray:
@@ -95,6 +156,8 @@ def main() -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", default=None, help="write each shape's scan and registration to DIR/NAME.npz")
     ap.add_argument("--from-kept", default=None, help="score the registrations kept in these folders (comma list)")
+    ap.add_argument("--parts-from", default=None,
+                    help="--variant clothed: kept clean registrations (comma list) that place the garments")
     a = ap.parse_args()
     realval = Path(a.realval)
     scorer = load_scorer(realval)
@@ -108,14 +171,24 @@ def main() -> int:
         kept.update({p.stem: p for p in Path(folder).glob("*.npz") if p.stem in keep})
     engine = None if a.from_kept else load_engine(a.checkpoint)
     options = json.loads(a.options)
+    clothed = a.variant == "clothed"
+    if clothed:
+        if not a.parts_from:
+            raise SystemExit("--variant clothed needs --parts-from (kept clean registrations)")
+        body = engine.body_model if engine is not None else load_body_model(body_model_path(None))
+        lbs = body.smpl.lbs_weights.detach().cpu().numpy()
+        ref_parts = reference_parts(scorer, realval, names, a.seed, a.parts_from.split(","), lbs)
     rng = np.random.default_rng(a.seed)
     shapes, rows = {}, []
     for k in names:
         z = np.load(realval / f"{k}.npz")
         v, f, gt = z["vertices"].astype(np.float64), z["faces"].astype(np.int64), z["smpl_matches"].astype(np.int64)
-        pts, faces, idx = scorer.make_scan(v, f, a.variant, rng)
+        pts, faces, idx = scorer.make_scan(v, f, "clean" if clothed else a.variant, rng)
         if k not in keep or (a.from_kept and k not in kept):
             continue
+        if clothed:  # each point's part: that of the nearest ground-truth vertex of the shape
+            parts = ref_parts[cKDTree(v[gt]).query(v[idx])[1]]
+            pts = dress(pts, faces, parts, np.random.default_rng([a.seed, int(k)]))
         pts = pts.astype(np.float32).astype(np.float64)  # score.py writes float32 PLY files
         orig_of_scan = np.full(len(pts), -1)
         orig_of_scan[: len(idx)] = idx

@@ -7,12 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.orientation import principal_tilts, scan_up, tilt_towards, upright_turn
 from model.pipeline import (TILTS, FitOutcome, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
                             orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
-                            replaces, stage_fit_and_refine, tied_with_best)
+                            misses_scan, replaces, stage_fit_and_refine, surface_fit, tied_with_best)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan, yaw_matrix
 
@@ -226,6 +227,33 @@ def test_a_tilted_retry_replaces_an_upright_registration_only_by_the_margin():
     assert replaces(outcome(0.0300, "x_up"), outcome(0.0310, "z_up"), margin)
     # an upright retry after a tilted one won (the righting, another yaw) needs no margin either
     assert replaces(outcome(0.0300), outcome(0.0310, "z_up"), margin)
+
+
+def test_only_a_registration_that_leaves_scan_far_from_the_body_is_retried_tilted(engine):
+    """A right body under a garment leaves the scan within a few cm (not 2); a wrong one leaves some of it far."""
+    params, synthetic = _a_pose_body(engine)
+    verts = body_vertices(engine, params)
+    sampled = make_scan(synthetic, ScanOptions(num_points=6000, noise=0.0), np.random.default_rng(0))
+    scan, near = sampled.points, sampled.vertex_of_point
+    normals = trimesh.Trimesh(synthetic.vertices, synthetic.faces, process=False).vertex_normals
+    opts = RegistrationOptions()
+
+    def outcome_on(points: np.ndarray) -> FitOutcome:
+        fit = surface_fit(verts, points, "full")
+        return FitOutcome(None, None, None, np.zeros((690, 3)), {"yaw": 0.0}, fit.score, fit.coverage, fit.reach)
+
+    rng = np.random.default_rng(1)
+    dressed = [scan + normals[near] * (thickness + rng.normal(0, 0.004, (len(scan), 1)))  # wrinkled, 4 mm
+               for thickness in (0.025, 0.035)]  # a shirt's thickness everywhere, 2.5 and 3.5 cm off the skin
+    centre = scan.mean(0)
+    turned = (scan - centre) @ yaw_matrix(0.8).T + centre  # the person turned 46 degrees from the body
+    assert not misses_scan(outcome_on(scan), opts)
+    for points in dressed:
+        out = outcome_on(points)
+        assert out.coverage < opts.retry_coverage, out  # the 2 cm test alone would retry these
+        assert not misses_scan(out, opts), out
+    wrong = outcome_on(turned)
+    assert misses_scan(wrong, opts) and wrong.reach < 0.9, wrong
 
 
 def test_each_tilt_stands_its_axis_up_and_is_a_rotation():
