@@ -23,6 +23,8 @@ garment's thickness (a shirt 1-3 cm, trousers 1-2.5, shoes 1-2, drawn per shape)
 of 8-20 cm, 4 mm sd), hands, forearms and head bare. Which body part a reference vertex lies on comes from
 registrations kept by an earlier clean run (``--parts-from``: the part of the body-model vertex nearest each
 ground-truth point, by majority over the shapes). The yaw and point order are the clean variant's.
+``--variant loose`` is the same with a jacket and baggy trousers: shirt and trousers twice as thick (2-6 and
+2-5 cm).
 
     NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py --variant clothed --parts-from runs/rv/clean
 
@@ -51,7 +53,10 @@ STAGES = ("template", "fit", "refine")
 SHIRT = (3, 6, 9, 13, 14, 16, 17)  # spine, chest, collars, upper arms: short sleeves
 TROUSERS = (0, 1, 2, 4, 5)  # pelvis, thighs, shins
 SHOES = (7, 8, 10, 11)
-GARMENT_THICKNESS_M = {SHIRT: (0.01, 0.03), TROUSERS: (0.01, 0.025), SHOES: (0.01, 0.02)}
+GARMENT_THICKNESS_M = {
+    "clothed": {SHIRT: (0.01, 0.03), TROUSERS: (0.01, 0.025), SHOES: (0.01, 0.02)},
+    "loose": {SHIRT: (0.02, 0.06), TROUSERS: (0.02, 0.05), SHOES: (0.01, 0.02)},
+}
 
 
 def load_scorer(realval: Path):
@@ -103,7 +108,8 @@ def reference_parts(scorer, realval: Path, names: list[str], seed: int, kept: li
     return votes.argmax(1)
 
 
-def dress(points: np.ndarray, faces: np.ndarray, parts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def dress(points: np.ndarray, faces: np.ndarray, parts: np.ndarray, rng: np.random.Generator,
+          garments: str = "clothed") -> np.ndarray:
     """(N, 3) a mesh scan's points moved out along their vertex normals as garments would put them.
 
     points (N, 3), faces (F, 3), parts (N,): each point's body part (skinning joint), -1 where unknown."""
@@ -111,7 +117,7 @@ def dress(points: np.ndarray, faces: np.ndarray, parts: np.ndarray, rng: np.rand
 
     normals = trimesh.Trimesh(points, faces, process=False).vertex_normals
     thickness = np.zeros(len(points))
-    for joints, (lo, hi) in GARMENT_THICKNESS_M.items():
+    for joints, (lo, hi) in GARMENT_THICKNESS_M[garments].items():
         thickness[np.isin(parts, joints)] = rng.uniform(lo, hi)
     waves = 12
     k = rng.standard_normal((waves, 3))
@@ -157,7 +163,7 @@ def main() -> int:
     ap.add_argument("--keep", default=None, help="write each shape's scan and registration to DIR/NAME.npz")
     ap.add_argument("--from-kept", default=None, help="score the registrations kept in these folders (comma list)")
     ap.add_argument("--parts-from", default=None,
-                    help="--variant clothed: kept clean registrations (comma list) that place the garments")
+                    help="--variant clothed or loose: kept clean registrations (comma list) that place the garments")
     a = ap.parse_args()
     realval = Path(a.realval)
     scorer = load_scorer(realval)
@@ -171,10 +177,10 @@ def main() -> int:
         kept.update({p.stem: p for p in Path(folder).glob("*.npz") if p.stem in keep})
     engine = None if a.from_kept else load_engine(a.checkpoint)
     options = json.loads(a.options)
-    clothed = a.variant == "clothed"
+    clothed = a.variant in GARMENT_THICKNESS_M
     if clothed:
         if not a.parts_from:
-            raise SystemExit("--variant clothed needs --parts-from (kept clean registrations)")
+            raise SystemExit(f"--variant {a.variant} needs --parts-from (kept clean registrations)")
         body = engine.body_model if engine is not None else load_body_model(body_model_path(None))
         lbs = body.smpl.lbs_weights.detach().cpu().numpy()
         ref_parts = reference_parts(scorer, realval, names, a.seed, a.parts_from.split(","), lbs)
@@ -188,7 +194,7 @@ def main() -> int:
             continue
         if clothed:  # each point's part: that of the nearest ground-truth vertex of the shape
             parts = ref_parts[cKDTree(v[gt]).query(v[idx])[1]]
-            pts = dress(pts, faces, parts, np.random.default_rng([a.seed, int(k)]))
+            pts = dress(pts, faces, parts, np.random.default_rng([a.seed, int(k)]), a.variant)
         pts = pts.astype(np.float32).astype(np.float64)  # score.py writes float32 PLY files
         orig_of_scan = np.full(len(pts), -1)
         orig_of_scan[: len(idx)] = idx
