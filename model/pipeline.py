@@ -130,6 +130,8 @@ class RegistrationOptions:
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     retry_reach: float = 0.96  # and the tilted retry only below this share within REACH_M (``misses_scan``)
     max_retries: int = 1  # orientations tried that way at most
+    retry_coarse_margin: float | None = 0.1  # an other-yaw retry whose best coarse pass lies worse on the scan than
+    # the kept registration's best coarse pass by more than this share is not refined (``gives_up_above``; None: off)
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
     tilt_retry: bool = True  # still missing the scan after that (``misses_scan``): try it laid on its side (TILTS);
     # not with refinement "none", whose unrefined fit covers little of any scan and which asks for speed
@@ -539,6 +541,7 @@ class FitOutcome:
     coverage: float = 0.0  # share of the working points within 2 cm of the final body
     reach: float = 0.0  # share of the working points within REACH_M of the final body
     others: list[tuple[float, str]] = field(default_factory=list)  # (yaw, tilt) of the estimates it won against
+    coarse_score: float = float("inf")  # its best coarse pass's ``body_score``, before limb search and refinement
 
 
 # SMPL joints of the arms (collars to hands), 1-based: their rows in body_pose are (j - 1) * 3 ... + 3.
@@ -586,7 +589,8 @@ def starts_to_refine(tried: list[tuple], limb_margin: float = LIMB_MARGIN) -> li
 
 def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm: Normalization,
                          work_metric: np.ndarray, opts: RegistrationOptions,
-                         timings: dict[str, float], view_axis: np.ndarray | None = None) -> FitOutcome:
+                         timings: dict[str, float], view_axis: np.ndarray | None = None,
+                         give_up_above: float | None = None) -> FitOutcome:
     """Fit each template estimate (one batch); from each fit, and (``opts.arm_restarts``) from it with its arms
     at rest, run the coarse Chamfer passes (part-constrained, and label-free with ``opts.free_restarts``; the
     starts of every estimate in one batch). The estimate whose best coarse pass lies best on the scan goes on,
@@ -594,7 +598,9 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     (``opts.limb_search``) starts with its limbs turned by ``search_limbs``, then in each family of starts the
     one whose body lies best on the scan (label-free surface distance) gets the full refinement, and the final
     surface distance picks among them. For a single view seen along ``view_axis`` (3,), the final score also
-    counts the body's overshoot of the view's silhouette.
+    counts the body's overshoot of the view's silhouette. Where that best coarse pass scores above
+    ``give_up_above`` (a retry against a kept registration, ``gives_up_above``), it stops before the limb
+    search: the outcome is that coarse pass, with an infinite surface distance, so it replaces no registration.
 
     On real people the field can put the hands on the chest (realval): a fit that follows it bends the
     elbows, and no refinement straightens them. Restarting the arms and letting the scan choose costs one
@@ -631,10 +637,15 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     coarse(named)
     # each estimate's best coarse pass, judged as orientations are (the silhouette overshoot for a single view)
     coarse_best = [body_score(body_vertices(engine, min(tried, key=lambda t: t[0])[2]), work_metric, opts.kind,
-                              view_axis).score if len(estimates) > 1 else min(t[0] for t in tried)
-                   for tried in tried_all]
+                              view_axis).score if len(estimates) > 1 or view_axis is not None
+                   else min(t[0] for t in tried) for tried in tried_all]
     e = preferred_hypothesis(coarse_best, opts.hypothesis_margin)
     est, (fitted, fit_info), tried = estimates[e], fitted_all[e], tried_all[e]
+    if give_up_above is not None and coarse_best[e] > give_up_above:
+        timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
+        return FitOutcome(fitted, min(tried, key=lambda t: t[0])[2], None, norm.normalized_to_metres(est.points),
+                          {"yaw": est.yaw, "tilt": est.tilt, "gave_up_after_coarse": True},
+                          others=[(x.yaw, x.tilt) for x in estimates if x is not est], coarse_score=coarse_best[e])
     search_record = {}
     if opts.limb_search:
         # from the fit and from the coarse pass that lies best on the scan: a limb is placed from its root
@@ -683,7 +694,8 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     return FitOutcome(fitted, params, displacements, norm.normalized_to_metres(est.points),
                       {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name, "fit": _json_safe(fit_info),
                        "refine": _json_safe(ref_info), "hypotheses": scores},
-                      judged.score, judged.coverage, judged.reach, [(x.yaw, x.tilt) for x in estimates if x is not est])
+                      judged.score, judged.coverage, judged.reach, [(x.yaw, x.tilt) for x in estimates if x is not est],
+                      coarse_best[e])
 
 
 # Legs (or arms) exchanged that move no vertex farther than this (m) are the same limbs: held symmetrically
@@ -789,6 +801,19 @@ def misses_scan(outcome: FitOutcome, opts: RegistrationOptions) -> bool:
     (noisy 36: 0.98 within 5 cm at the wrong yaw, 7.0 against 3.6 cm), so the other-yaw retry keeps the
     2 cm test alone."""
     return outcome.coverage < opts.retry_coverage and outcome.reach < opts.retry_reach
+
+
+def gives_up_above(kept: FitOutcome, margin: float | None) -> float | None:
+    """The coarse score (``body_score`` of a retry's best coarse pass) above which an other-yaw retry stops
+    before the limb search and the refinement, most of its cost: worse than the kept registration's best
+    coarse pass by more than ``margin`` (None: never).
+
+    Between orientations the coarse passes already tell (``stage_fit_and_refine``). Realval, every variant
+    and clothed (session 32), 50 other-yaw retries: the 21 that won had coarse passes at most 4.7% behind the
+    kept one's (most within 1%, yet their bodies 3-11 cm from the kept ones at the 95th percentile: other
+    bodies, not the same again); 12 were 11.5-74% behind, and none of those won where they were refined
+    (clean, clothed) or changed a registration where they were not (every variant's scores the same)."""
+    return None if margin is None else kept.coarse_score * (1.0 + margin)
 
 
 def replaces(retry: FitOutcome, outcome: FitOutcome, tilt_margin: float) -> bool:
@@ -950,14 +975,20 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
     tried = [est.yaw for est in estimates]
     retries = []
 
-    def better_of(outcome: FitOutcome, ests: list[TemplateEstimate]) -> FitOutcome:
+    def better_of(outcome: FitOutcome, ests: list[TemplateEstimate], give_up_above: float | None = None
+                  ) -> FitOutcome:
         """Fit and refine one more orientation's estimate (the best of ``ests`` after the coarse passes); the
-        better surface wins (``replaces``: a tilted one over an upright one by ``tilt_margin``)."""
-        retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis)
+        better surface wins (``replaces``: a tilted one over an upright one by ``tilt_margin``). Not refined
+        where its best coarse pass scores above ``give_up_above``."""
+        retry = stage_fit_and_refine(engine, ests, norm, work_metric, opts, timings, view_axis, give_up_above)
         yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
+        gave_up = retry.info.get("gave_up_after_coarse", False)
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
-                        "coverage": round(retry.coverage, 4), "reach": round(retry.reach, 4),
-                        "surface_distance_m": round(retry.surface_distance, 5)})
+                        "coarse_m": round(retry.coarse_score, 5), "kept_coarse_m": round(outcome.coarse_score, 5),
+                        "kept_surface_distance_m": round(outcome.surface_distance, 5),
+                        **({"gave_up_after_coarse": True} if gave_up else
+                           {"coverage": round(retry.coverage, 4), "reach": round(retry.reach, 4),
+                            "surface_distance_m": round(retry.surface_distance, 5)})})
         return retry if replaces(retry, outcome, opts.tilt_margin) else outcome
 
     while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
@@ -968,7 +999,8 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
             break
         progress("retry", 0.70)
         tried.append(yaw)
-        outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)])
+        outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)],
+                            gives_up_above(outcome, opts.retry_coarse_margin))
     if misses_scan(outcome, opts) and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each), estimate and fit the best-ranked tilted orientations,

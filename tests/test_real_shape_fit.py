@@ -304,6 +304,27 @@ def test_the_tilted_orientation_whose_fitted_body_lies_on_the_scan_ranks_first_a
     assert outcome.fitted is ranked[0][1].fit[0]  # fitted once, not again
 
 
+def test_a_retry_whose_coarse_pass_lies_worse_than_the_kept_one_stops_before_the_refinement(engine):
+    from model.pipeline import gives_up_above, replaces, stage_estimate
+
+    verts, points = _lying_body(engine)
+    pts, norm = normalize(points)
+    work = norm.normalized_to_metres(pts)
+    opts = RegistrationOptions(arm_restarts=False, limb_search=False, part_refine_iters=0, chamfer_iters=10)
+    right, wrong = (stage_estimate(engine, pts, 0.0, opts, tilt) for tilt in ("minus_z_up", "z_up"))
+    kept = stage_fit_and_refine(engine, [right], norm, work, opts, {})
+    assert np.isfinite(kept.coarse_score) and np.isfinite(kept.surface_distance)
+    give_up = gives_up_above(kept, opts.retry_coarse_margin)
+    assert opts.retry_coarse_margin == 0.1 and np.isclose(give_up, kept.coarse_score * 1.1)
+    assert gives_up_above(kept, None) is None
+    retry = stage_fit_and_refine(engine, [wrong], norm, work, opts, {}, give_up_above=give_up)
+    assert retry.info.get("gave_up_after_coarse") and retry.coarse_score > give_up, (retry.coarse_score, give_up)
+    assert retry.surface_distance == float("inf") and not replaces(retry, kept, opts.tilt_margin)
+    # the right estimate, under the same threshold, passes it and is refined as without one
+    again = stage_fit_and_refine(engine, [right], norm, work, opts, {}, give_up_above=give_up)
+    assert not again.info.get("gave_up_after_coarse") and np.isclose(again.surface_distance, kept.surface_distance)
+
+
 def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
     # A body lying on its back, scanned with +Y up: no turn about +Y stands it up for the network (realval
     # shape 32, a leap with the torso near horizontal, failed the same way). The upright orientations cover
