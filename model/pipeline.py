@@ -810,9 +810,10 @@ def gives_up_above(kept: FitOutcome, margin: float | None) -> float | None:
 
     Between orientations the coarse passes already tell (``stage_fit_and_refine``). Realval, every variant
     and clothed (session 32), 50 other-yaw retries: the 21 that won had coarse passes at most 4.7% behind the
-    kept one's (most within 1%, yet their bodies 3-11 cm from the kept ones at the 95th percentile: other
-    bodies, not the same again); 12 were 11.5-74% behind, and none of those won where they were refined
-    (clean, clothed) or changed a registration where they were not (every variant's scores the same)."""
+    kept one's (under loose clothes 11 of 22 won, up to 6.7% behind), most within 1%, yet with bodies 3-11 cm
+    from the kept ones at the 95th percentile (other bodies, not the same again); 12 were 11.5-74% behind,
+    and none of those won where they were refined (clean, clothed) or changed a registration where they were
+    not (every variant's scores the same)."""
     return None if margin is None else kept.coarse_score * (1.0 + margin)
 
 
