@@ -130,6 +130,9 @@ class RegistrationOptions:
     retry_coverage: float = 0.8  # below this share of the scan within 2 cm, try another orientation too
     retry_reach: float = 0.96  # and the tilted retry only below this share within REACH_M (``misses_scan``)
     max_retries: int = 1  # orientations tried that way at most
+    retry_yaws: int = 3  # yaws one such retry may estimate: where the first gives up after its coarse passes
+    # (``retry_coarse_margin``), the others a quarter turn from every yaw tried (up to this many in all) are
+    # estimated, fitted and coarse-passed together, and the one lying best goes on (``retry_yaws``)
     retry_coarse_margin: float | None = 0.1  # an other-yaw retry whose best coarse pass lies worse on the scan than
     # the kept registration's best coarse pass by more than this share is not refined (``gives_up_above``; None: off)
     retry_separation: float = np.pi / 2  # a retried yaw is at least this far from every yaw tried (radians)
@@ -164,6 +167,8 @@ class RegistrationOptions:
             raise ScanError("bad_option", f"template_points must be one of {TEMPLATE_POINTS}")
         if not (isinstance(opts.screen_yaws, int) and 1 <= opts.screen_yaws <= 16):
             raise ScanError("bad_option", "screen_yaws must be an integer in [1, 16]")
+        if not (isinstance(opts.retry_yaws, int) and 1 <= opts.retry_yaws <= 16):
+            raise ScanError("bad_option", "retry_yaws must be an integer in [1, 16]")
         return opts
 
     def ran(self, engine: "Engine") -> dict:
@@ -364,6 +369,18 @@ def next_distinct_yaw(ranked: list[float], tried: list[float], separation: float
         if min(gaps, default=np.inf) >= separation - 1e-6:
             return yaw
     return None
+
+
+def retry_yaws(ranked: list[float], tried: list[float], count: int, separation: float = np.pi / 2) -> list[float]:
+    """Up to ``count`` of the ``ranked`` yaws (radians, best first) for one other-yaw retry, each at least
+    ``separation`` from every ``tried`` yaw and from each other (``next_distinct_yaw`` in turn)."""
+    picked: list[float] = []
+    while len(picked) < count:
+        yaw = next_distinct_yaw(ranked, tried + picked, separation)
+        if yaw is None:
+            break
+        picked.append(yaw)
+    return picked
 
 
 def stage_estimate(engine: Engine, points: np.ndarray, yaw: float, opts: RegistrationOptions,
@@ -640,11 +657,13 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
                               view_axis).score if len(estimates) > 1 or view_axis is not None
                    else min(t[0] for t in tried) for tried in tried_all]
     e = preferred_hypothesis(coarse_best, opts.hypothesis_margin)
+    by_yaw = {"coarse_m_by_yaw": {round(x.yaw, 3): round(c, 5) for x, c in zip(estimates, coarse_best)}
+              } if len(estimates) > 1 else {}
     est, (fitted, fit_info), tried = estimates[e], fitted_all[e], tried_all[e]
     if give_up_above is not None and coarse_best[e] > give_up_above:
         timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
         return FitOutcome(fitted, min(tried, key=lambda t: t[0])[2], None, norm.normalized_to_metres(est.points),
-                          {"yaw": est.yaw, "tilt": est.tilt, "gave_up_after_coarse": True},
+                          {"yaw": est.yaw, "tilt": est.tilt, "gave_up_after_coarse": True, **by_yaw},
                           others=[(x.yaw, x.tilt) for x in estimates if x is not est], coarse_score=coarse_best[e])
     search_record = {}
     if opts.limb_search:
@@ -693,7 +712,7 @@ def stage_fit_and_refine(engine: Engine, estimates: list[TemplateEstimate], norm
     timings["refine"] = round(timings.get("refine", 0.0) + time.perf_counter() - t1, 3)
     return FitOutcome(fitted, params, displacements, norm.normalized_to_metres(est.points),
                       {"yaw": est.yaw, "tilt": est.tilt, "refine_start": start_name, "fit": _json_safe(fit_info),
-                       "refine": _json_safe(ref_info), "hypotheses": scores},
+                       "refine": _json_safe(ref_info), "hypotheses": scores, **by_yaw},
                       judged.score, judged.coverage, judged.reach, [(x.yaw, x.tilt) for x in estimates if x is not est],
                       coarse_best[e])
 
@@ -985,6 +1004,7 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
         yaw, tilt = retry.info["yaw"], retry.info.get("tilt", "upright")
         gave_up = retry.info.get("gave_up_after_coarse", False)
         retries.append({"yaw": round(yaw, 3), **({} if tilt == "upright" else {"tilt": tilt}),
+                        **({"coarse_m_by_yaw": retry.info["coarse_m_by_yaw"]} if "coarse_m_by_yaw" in retry.info else {}),
                         "coarse_m": round(retry.coarse_score, 5), "kept_coarse_m": round(outcome.coarse_score, 5),
                         "kept_surface_distance_m": round(outcome.surface_distance, 5),
                         **({"gave_up_after_coarse": True} if gave_up else
@@ -992,16 +1012,29 @@ def register_person(engine: Engine, scan: Scan, body_mask: np.ndarray, norm: Nor
                             "surface_distance_m": round(retry.surface_distance, 5)})})
         return retry if replaces(retry, outcome, opts.tilt_margin) else outcome
 
-    while outcome.coverage < opts.retry_coverage and len(retries) < opts.max_retries:
+    ranked_yaws = [y for _, y in orients]
+    for _ in range(opts.max_retries):
+        if outcome.coverage >= opts.retry_coverage:
+            break
         # A poor fit is often a wrong orientation (the screening can rank a yaw and its neighbour first, and
         # the person's back as their front): try the best-ranked yaw far from every one tried, keep the better.
-        yaw = next_distinct_yaw([y for _, y in orients], tried, opts.retry_separation)
+        yaw = next_distinct_yaw(ranked_yaws, tried, opts.retry_separation)
         if yaw is None:
             break
         progress("retry", 0.70)
         tried.append(yaw)
-        outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)],
-                            gives_up_above(outcome, opts.retry_coarse_margin))
+        give_up = gives_up_above(outcome, opts.retry_coarse_margin)
+        outcome = better_of(outcome, [stage_estimate(engine, pts_norm, yaw, opts)], give_up)
+        if retries[-1].get("gave_up_after_coarse") and opts.retry_yaws > 1:
+            # That yaw lies far worse than the kept one already after its coarse passes, and the person's front
+            # may lie where the screening ranked lower (realval under loose clothes, 12: backwards at the first
+            # yaw, the retry's 26% behind, the front ranked after both): the other yaws a quarter turn from
+            # every one tried, together, the best-lying going on (only where the first gives up: 15 of 72
+            # realval retries in session 32, every variant and clothed; the others never pay for them)
+            more = retry_yaws(ranked_yaws, tried, opts.retry_yaws - 1, opts.retry_separation)
+            if more:
+                tried += more
+                outcome = better_of(outcome, [stage_estimate(engine, pts_norm, y, opts) for y in more], give_up)
     if misses_scan(outcome, opts) and opts.tilt_retry and opts.refinement != "none":
         # Still poor: the person may not be upright (lying, leaping, diving), which no yaw fixes. Screen the
         # scan laid on each side (half the yaws each), estimate and fit the best-ranked tilted orientations,

@@ -4,6 +4,8 @@ truth; the failure is put in by hand."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -12,8 +14,9 @@ import trimesh
 from model.fitting import BodyParams, PartMatcher, posed_vertices
 from model.orientation import principal_tilts, scan_up, tilt_towards, upright_turn
 from model.pipeline import (TILTS, FitOutcome, RegistrationOptions, TemplateEstimate, body_vertices, next_distinct_yaw,
-                            orientation_matrix, preferred_hypothesis, register_scan, screened_hypotheses,
-                            misses_scan, replaces, stage_fit_and_refine, surface_fit, tied_with_best)
+                            orientation_matrix, registered_vertices, preferred_hypothesis, register_scan, screened_hypotheses,
+                            misses_scan, replaces, retry_yaws, stage_fit_and_refine, surface_fit,
+                            tied_with_best)
 from model.scan_io import Scan, normalize
 from model.synthetic import ScanOptions, SyntheticBody, make_scan, yaw_matrix
 
@@ -155,6 +158,17 @@ def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
     assert next_distinct_yaw(ranked, [np.pi, 0.0]) is None  # nothing left a quarter turn from both
     assert next_distinct_yaw(ranked, [np.pi], separation=np.pi / 8) == 1.25 * np.pi
     assert next_distinct_yaw([0.1], [2 * np.pi - 0.1], separation=0.5) is None  # distance wraps around
+
+
+def test_one_retry_can_estimate_several_yaws_each_a_quarter_turn_from_the_others():
+    eighths = [k * np.pi / 4 for k in (4, 5, 0, 3, 1, 6, 2, 7)]  # a screening's ranking, best first
+    assert retry_yaws(eighths, [np.pi], 1) == [0.0]  # as next_distinct_yaw
+    # the back (0) first, then the sides: each at least a quarter turn from the tried one and from each other
+    # the back (0) first, then the sides in the screening's order, each a quarter turn from all the others;
+    # the neighbours of a yaw tried (5, 3, 1 and 7 eighths) never
+    assert retry_yaws(eighths, [np.pi], 3) == [0.0, 1.5 * np.pi, 0.5 * np.pi]
+    assert retry_yaws(eighths, [np.pi], 5) == [0.0, 1.5 * np.pi, 0.5 * np.pi]  # no fourth yaw that far apart
+    assert retry_yaws(eighths, [np.pi, 0.0, 1.5 * np.pi, 0.5 * np.pi], 2) == []
 
 
 def test_of_two_orientations_the_coarse_passes_pick_the_right_one_and_only_it_is_refined(engine):
@@ -323,6 +337,29 @@ def test_a_retry_whose_coarse_pass_lies_worse_than_the_kept_one_stops_before_the
     # the right estimate, under the same threshold, passes it and is refined as without one
     again = stage_fit_and_refine(engine, [right], norm, work, opts, {}, give_up_above=give_up)
     assert not again.info.get("gave_up_after_coarse") and np.isclose(again.surface_distance, kept.surface_distance)
+
+
+def test_where_a_retrys_yaw_gives_up_the_other_yaws_together_send_the_best_lying_one_on(engine):
+    # ``retry_yaws``: the retry's first orientation lies far worse than the kept registration after its coarse
+    # passes and stops there; the other orientations, estimated and coarse-passed together, send on the one
+    # that lies best, which is refined under the same threshold (realval loose 12: its front ranked third)
+    from model.pipeline import gives_up_above, stage_estimate
+
+    verts, points = _lying_body(engine)
+    pts, norm = normalize(points)
+    work = norm.normalized_to_metres(pts)
+    opts = RegistrationOptions(arm_restarts=False, limb_search=False, part_refine_iters=0, chamfer_iters=10)
+    assert opts.retry_yaws == 3
+    wrong, other, right = (stage_estimate(engine, pts, 0.0, opts, tilt) for tilt in ("z_up", "x_up", "minus_z_up"))
+    kept = stage_fit_and_refine(engine, [right], norm, work, opts, {})
+    give_up = gives_up_above(kept, 0.02)  # a kept registration as good as the right one: the wrong ones give up
+    first = stage_fit_and_refine(engine, [wrong], norm, work, opts, {}, give_up_above=give_up)
+    assert first.info.get("gave_up_after_coarse"), first.coarse_score
+    found = stage_fit_and_refine(engine, [other, right], norm, work, opts, {}, give_up_above=give_up)
+    assert found.info["tilt"] == "minus_z_up" and not found.info.get("gave_up_after_coarse"), found.info
+    assert set(found.info["coarse_m_by_yaw"]) == {0.0}  # one yaw, two tilts here: a record per yaw
+    error = np.linalg.norm(registered_vertices(engine, found.params, found.displacements) - verts, axis=1).mean()
+    assert error < 0.05, error
 
 
 def test_a_person_lying_down_is_registered_through_the_tilted_retry(engine):
