@@ -149,7 +149,10 @@ def test_the_api_reaps_too_when_no_worker_is_left(env, store, make_client):
     _lapse(store, job_id)
     with make_client():  # its housekeeping loop runs a first round at start-up
         deadline = time.monotonic() + 10
-        while store.get(job_id).status == RUNNING and time.monotonic() < deadline:
+        # the reaper marks the job queued, then sends its message: wait for both (the test alone saw the
+        # status before the message)
+        while ((store.get(job_id).status == RUNNING or queue_depth(store.r, env.settings()) == 0)
+               and time.monotonic() < deadline):
             time.sleep(0.05)
     assert store.get(job_id).status == QUEUED
     assert queue_depth(store.r, env.settings()) == 1
