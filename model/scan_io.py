@@ -1314,7 +1314,8 @@ def _enough_distinct(points: np.ndarray, k: int) -> bool:
     """Whether ``points`` (N, 3) of any numeric dtype (finite) holds at least ``k`` distinct rows. Exact.
 
     Rows compare by value (``-0.0 == 0.0``), as ``np.unique(axis=0)`` does, so float32 data and its
-    float64 copy get the same answer. Cheapest evidence first: a prefix, then an even sample of 4k rows
+    float64 copy get the same answer. Cheapest evidence first: a prefix (one of its columns, then its
+    rows), then an even sample of 4k rows
     (a real scan is decided there, in well under a millisecond); then the distinct values of each
     coordinate (k of them in one column mean k distinct rows); only when every column has fewer than k
     values do rows get exact integer codes (< k**3, no overflow) that are counted in one 1-D pass.
@@ -1326,7 +1327,10 @@ def _enough_distinct(points: np.ndarray, k: int) -> bool:
         return False
     if k <= 1:
         return True
-    if len(np.unique(points[: 4 * k], axis=0)) >= k:
+    head = points[: 4 * k]
+    if any(len(np.unique(head[:, c])) >= k for c in range(head.shape[1])):  # k values in one column
+        return True
+    if len(np.unique(head, axis=0)) >= k:
         return True
     step = max(1, n // (4 * k))
     if len(np.unique(points[::step][: 4 * k], axis=0)) >= k:
@@ -1351,7 +1355,8 @@ def _check_points(file_type: str, pts: np.ndarray, caps: _Caps) -> None:
         raise ScanError("empty", f"the {file_type.upper()} file holds no points", 422)
     if n > caps.max_points:
         raise _too_many_points(n, caps.max_points)
-    if pts.dtype.kind == "f" and not np.isfinite(pts).all():
+    # min and max propagate NaN and show an infinity: two reductions, no (N, 3) mask on the good path
+    if pts.dtype.kind == "f" and not (np.isfinite(pts.min()) and np.isfinite(pts.max())):
         bad = int((~np.isfinite(pts)).any(axis=1).sum())
         raise ScanError("non_finite", f"{bad} of {n} points have NaN or infinite coordinates", 422)
     if not _enough_distinct(pts, caps.min_points):
