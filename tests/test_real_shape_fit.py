@@ -163,7 +163,6 @@ def test_a_retry_turns_the_scan_away_from_every_orientation_tried():
 def test_one_retry_can_estimate_several_yaws_each_a_quarter_turn_from_the_others():
     eighths = [k * np.pi / 4 for k in (4, 5, 0, 3, 1, 6, 2, 7)]  # a screening's ranking, best first
     assert retry_yaws(eighths, [np.pi], 1) == [0.0]  # as next_distinct_yaw
-    # the back (0) first, then the sides: each at least a quarter turn from the tried one and from each other
     # the back (0) first, then the sides in the screening's order, each a quarter turn from all the others;
     # the neighbours of a yaw tried (5, 3, 1 and 7 eighths) never
     assert retry_yaws(eighths, [np.pi], 3) == [0.0, 1.5 * np.pi, 0.5 * np.pi]
