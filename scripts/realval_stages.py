@@ -24,9 +24,16 @@ of 8-20 cm, 4 mm sd), hands, forearms and head bare. Which body part a reference
 registrations kept by an earlier clean run (``--parts-from``: the part of the body-model vertex nearest each
 ground-truth point, by majority over the shapes). The yaw and point order are the clean variant's.
 ``--variant loose`` is the same with a jacket and baggy trousers: shirt and trousers twice as thick (2-6 and
-2-5 cm).
+2-5 cm). ``--variant skirt`` is the clothed shirt and shoes with a skirt instead of trousers (``skirt``): the
+hips and thighs from 5 cm above the hips' centre down to 35-50% of the way to the floor lie on the convex hull
+round them at each height, flared 10 degrees, so the legs are hidden inside it and the gap between them is cloth.
 
     NFICP_THREADS=1 .venv/bin/python scripts/realval_stages.py --variant clothed --parts-from runs/rv/clean
+
+``--capture`` (with a mesh variant: clean, noisy, clothed, loose) keeps the vertices of the variant's scan a
+capture rig would return (``capture``): those 16 cameras round the person see (armpits, the crotch and under
+the chin go missing where the body hides them), not the soles, thinned unevenly to 35-100% over ~40 cm, with
+3 mm of noise; the faces between the kept vertices stay. The yaw is the variant's.
 
 For validation only: the shapes stay outside the repository, and nothing here trains on them.
 """
@@ -56,7 +63,9 @@ SHOES = (7, 8, 10, 11)
 GARMENT_THICKNESS_M = {
     "clothed": {SHIRT: (0.01, 0.03), TROUSERS: (0.01, 0.025), SHOES: (0.01, 0.02)},
     "loose": {SHIRT: (0.02, 0.06), TROUSERS: (0.02, 0.05), SHOES: (0.01, 0.02)},
+    "skirt": {SHIRT: (0.01, 0.03), SHOES: (0.01, 0.02)},  # and the skirt (``skirt``) over the hips and thighs
 }
+SKIRTED = (0, 1, 2)  # pelvis and thighs
 
 
 def load_scorer(realval: Path):
@@ -127,6 +136,84 @@ def dress(points: np.ndarray, faces: np.ndarray, parts: np.ndarray, rng: np.rand
     return points + normals * offset[:, None]
 
 
+# What a capture rig sees: cameras round the person at two heights (yaw every 45 degrees, looking level and
+# from 35 degrees above); the soles stand on the floor and are never seen.
+CAPTURE_CAMERAS = np.array([[np.sin(y) * np.cos(e), np.sin(e), np.cos(y) * np.cos(e)]
+                            for e in (0.0, np.radians(35.0)) for y in np.radians(np.arange(0, 360, 45))])
+
+
+def capture(points: np.ndarray, faces: np.ndarray, rng: np.random.Generator, cell: float = 0.02,
+            depth: float = 0.015, noise: float = 0.003, wavelength: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+    """(kept (N,) bool, noisy points (N, 3)): a mesh scan's vertices as a capture rig would return them. A vertex
+    is kept where some camera of ``CAPTURE_CAMERAS`` sees it (within ``depth`` of the front-most of 30,000
+    points sampled on the surface in its ``cell`` of that camera's image; orthographic), and not on a sole
+    (facing down within 3 cm of the lowest point); then thinned unevenly (kept with a probability of 0.35-1 that
+    varies over ``wavelength``, as coverage and range do) and given ``noise`` (m, Gaussian).
+
+    points (N, 3) metres, +Y up; faces (F, 3). Armpits, the crotch, between the legs and under the chin go
+    missing where the body hides them, as on real captures."""
+    import trimesh
+
+    from model.views import image_plane
+
+    mesh = trimesh.Trimesh(points, faces, process=False)
+    dense = np.asarray(trimesh.sample.sample_surface(mesh, 30000, seed=int(rng.integers(2**31)))[0], np.float64)
+    seen = np.zeros(len(points), bool)
+    for cam in CAPTURE_CAMERAS:
+        plane = image_plane(cam).T
+        cells = [np.floor(x @ plane / cell).astype(np.int64) for x in (dense, points)]
+        lo = np.minimum(cells[0].min(0), cells[1].min(0))
+        width = int(max(cells[0][:, 1].max(), cells[1][:, 1].max()) - lo[1]) + 1
+        key_dense, key_pts = [(c[:, 0] - lo[0]) * width + (c[:, 1] - lo[1]) for c in cells]
+        front = np.full(int(max(key_dense.max(), key_pts.max())) + 1, -np.inf)
+        np.maximum.at(front, key_dense, dense @ cam)
+        seen |= points @ cam >= front[key_pts] - depth
+    normals = mesh.vertex_normals
+    sole = (normals[:, 1] < -0.5) & (points[:, 1] < points[:, 1].min() + 0.03)
+    k = rng.standard_normal((3, 3))
+    k *= (2 * np.pi / wavelength / np.linalg.norm(k, axis=1))[:, None]
+    density = 0.35 + 0.65 * (0.5 + 0.5 * np.sin(points @ k.T + rng.uniform(0, 2 * np.pi, 3)).mean(1))
+    kept = seen & ~sole & (rng.uniform(size=len(points)) < density)
+    return kept, points + rng.normal(0.0, noise, points.shape)
+
+
+def skirt(points: np.ndarray, parts: np.ndarray, rng: np.random.Generator, slice_m: float = 0.02,
+          window: float = 0.03) -> np.ndarray:
+    """(N, 3) the points of the hips and thighs (``SKIRTED`` parts) between the waist and the hem moved onto a
+    skirt: at each height (``slice_m`` slices, the points within ``window`` of it), the convex hull round them
+    on the floor plane, pushed out 1 cm and flared 10 degrees below the waist. The legs vanish inside it, the
+    gap between them is cloth. The waist is 5 cm above the hips' centre, the hem 35-50% of the way from it to
+    the floor (drawn per shape). points (N, 3) metres, +Y up; parts (N,) as ``dress`` takes them."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    out = np.array(points, np.float64)
+    hips = np.isin(parts, SKIRTED)
+    if hips.sum() < 50:
+        return out
+    waist = float(points[parts == 0, 1].mean()) + 0.05 if (parts == 0).any() else float(points[hips, 1].max())
+    hem = waist - rng.uniform(0.35, 0.5) * (waist - float(points[:, 1].min()))
+    under = hips & (points[:, 1] < waist) & (points[:, 1] > hem)
+    for y in np.arange(hem, waist, slice_m):
+        ring = points[hips & (np.abs(points[:, 1] - y) < window)][:, [0, 2]]
+        moved = np.flatnonzero(under & (np.abs(points[:, 1] - y) <= slice_m / 2))
+        if len(ring) < 10 or not len(moved):
+            continue
+        try:
+            hull = ConvexHull(ring)
+        except QhullError:
+            continue
+        centre = ring[hull.vertices].mean(0)
+        normal, offset = hull.equations[:, :2], hull.equations[:, 2]
+        reach = -(offset + normal @ centre)  # each edge's distance from the centre (> 0 inside)
+        away = points[moved][:, [0, 2]] - centre
+        direction = away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
+        dots = direction @ normal.T
+        radius = np.where(dots > 1e-9, reach / np.maximum(dots, 1e-9), np.inf).min(1)
+        radius += 0.01 + np.tan(np.radians(10.0)) * (waist - y)
+        out[moved, 0], out[moved, 2] = (centre + direction * radius[:, None]).T
+    return out
+
+
 def pair_errors(a: dict, b: dict, stage: str) -> np.ndarray:
     """Errors (m) of the reference points of A mapped into B, as score.py computes them."""
     s2t, _ = a["corr"][stage]
@@ -164,8 +251,12 @@ def main() -> int:
     ap.add_argument("--from-kept", default=None, help="score the registrations kept in these folders (comma list)")
     ap.add_argument("--parts-from", default=None,
                     help="--variant clothed or loose: kept clean registrations (comma list) that place the garments")
+    ap.add_argument("--capture", action="store_true",
+                    help="a mesh variant's scan as a capture rig would return it (holes, uneven density, noise)")
     a = ap.parse_args()
     realval = Path(a.realval)
+    if a.capture and a.variant not in ("clean", "noisy", *GARMENT_THICKNESS_M):
+        raise SystemExit("--capture needs a mesh variant: clean, noisy, clothed or loose")
     scorer = load_scorer(realval)
     names = sorted((p.stem for p in realval.glob("*.npz")), key=int)
     if a.shapes:  # the scans must come from the same random stream as score.py: draw all, keep some
@@ -195,6 +286,13 @@ def main() -> int:
         if clothed:  # each point's part: that of the nearest ground-truth vertex of the shape
             parts = ref_parts[cKDTree(v[gt]).query(v[idx])[1]]
             pts = dress(pts, faces, parts, np.random.default_rng([a.seed, int(k)]), a.variant)
+            if a.variant == "skirt":
+                pts = skirt(pts, parts, np.random.default_rng([a.seed, int(k), 2]))
+        if a.capture:  # the scan's vertices a capture rig would return, the mesh between them
+            seen, noisy = capture(pts, faces, np.random.default_rng([a.seed, int(k), 1]))
+            new_of_old = np.cumsum(seen) - 1
+            faces = new_of_old[faces[seen[faces].all(1)]]
+            pts, idx = noisy[seen], idx[seen]
         pts = pts.astype(np.float32).astype(np.float64)  # score.py writes float32 PLY files
         orig_of_scan = np.full(len(pts), -1)
         orig_of_scan[: len(idx)] = idx
