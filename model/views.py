@@ -56,19 +56,25 @@ def image_plane(direction: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(d, u)])
 
 
-def visible_mask(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03) -> np.ndarray:
+def visible_mask(points: np.ndarray, direction: np.ndarray, cell: float = 0.02, depth: float = 0.03,
+                 occluders: np.ndarray | None = None) -> np.ndarray:
     """(N,) True for the ``points`` (N, 3), metres, seen from far along ``direction`` (3,): those within
     ``depth`` of the front-most point of their ``cell`` x ``cell`` square of the image plane (a depth
-    camera's z-buffer, at the resolution the points allow)."""
+    camera's z-buffer, at the resolution the points allow). ``occluders`` (M, 3): the surface that hides
+    them where it is not the points themselves (a dense sample of the mesh the points are the vertices of,
+    whose own vertices are too sparse to hide one another); a point whose square holds none is seen."""
     d = np.asarray(direction, np.float64)
     d = d / np.linalg.norm(d)
-    ij = np.floor(points @ image_plane(d).T / cell).astype(np.int64)
+    hiding = points if occluders is None else np.asarray(occluders, np.float64)
+    every = points if occluders is None else np.concatenate([hiding, points])
+    ij = np.floor(every @ image_plane(d).T / cell).astype(np.int64)
     ij -= ij.min(0)
     _, pixel = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
-    toward = points @ d
+    pixel = pixel.reshape(-1)
+    toward = every @ d
     front = np.full(int(pixel.max()) + 1, -np.inf)
-    np.maximum.at(front, pixel, toward)
-    return toward >= front[pixel] - depth
+    np.maximum.at(front, pixel[:len(hiding)], toward[:len(hiding)])
+    return (toward >= front[pixel] - depth)[len(every) - len(points):]
 
 
 def silhouette_overshoot(body: np.ndarray, points: np.ndarray, direction: np.ndarray) -> float:

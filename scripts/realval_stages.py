@@ -154,20 +154,13 @@ def capture(points: np.ndarray, faces: np.ndarray, rng: np.random.Generator, cel
     missing where the body hides them, as on real captures."""
     import trimesh
 
-    from model.views import image_plane
+    from model.views import visible_mask
 
     mesh = trimesh.Trimesh(points, faces, process=False)
     dense = np.asarray(trimesh.sample.sample_surface(mesh, 30000, seed=int(rng.integers(2**31)))[0], np.float64)
     seen = np.zeros(len(points), bool)
     for cam in CAPTURE_CAMERAS:
-        plane = image_plane(cam).T
-        cells = [np.floor(x @ plane / cell).astype(np.int64) for x in (dense, points)]
-        lo = np.minimum(cells[0].min(0), cells[1].min(0))
-        width = int(max(cells[0][:, 1].max(), cells[1][:, 1].max()) - lo[1]) + 1
-        key_dense, key_pts = [(c[:, 0] - lo[0]) * width + (c[:, 1] - lo[1]) for c in cells]
-        front = np.full(int(max(key_dense.max(), key_pts.max())) + 1, -np.inf)
-        np.maximum.at(front, key_dense, dense @ cam)
-        seen |= points @ cam >= front[key_pts] - depth
+        seen |= visible_mask(points, cam, cell, depth, occluders=dense)
     normals = mesh.vertex_normals
     sole = (normals[:, 1] < -0.5) & (points[:, 1] < points[:, 1].min() + 0.03)
     k = rng.standard_normal((3, 3))

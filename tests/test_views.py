@@ -6,7 +6,7 @@ import numpy as np
 import trimesh
 
 from model.synthetic import ScanOptions, make_bodies, make_scan
-from model.views import SINGLE_VIEW_SHARE, silhouette_overshoot, single_view, visible_share
+from model.views import SINGLE_VIEW_SHARE, silhouette_overshoot, single_view, visible_mask, visible_share
 
 
 def _surface(body, rng, n=40000):
@@ -115,3 +115,21 @@ def test_body_score_counts_the_silhouette_overshoot_only_for_a_single_view(body_
     assert outside.overshoot > 0.03
     plain = body_score(other, view, "partial")
     assert plain.overshoot is None and abs(outside.score - plain.score - outside.overshoot) < 1e-9
+
+
+def test_sparse_points_are_hidden_by_the_surface_they_sample_not_by_each_other():
+    # two parallel sheets seen face on, 10 cm apart: vertices too sparse (one per 5 cm) to hide each other in a
+    # 2 cm z-buffer are all "seen" on their own, and the far sheet's are hidden once the near sheet's dense
+    # surface stands in front of them
+    grid = np.stack(np.meshgrid(np.arange(0, 1, 0.05), np.arange(0, 1, 0.05)), -1).reshape(-1, 2)
+    near = np.column_stack([grid, np.full(len(grid), 0.1)])
+    far = np.column_stack([grid + 0.025, np.zeros(len(grid))])  # never in a near vertex's square
+    fine = np.stack(np.meshgrid(np.arange(0, 1.05, 0.005), np.arange(0, 1.05, 0.005)), -1).reshape(-1, 2)
+    surface = np.column_stack([fine, np.full(len(fine), 0.1)])
+    camera = np.array([0.0, 0.0, 1.0])
+    vertices = np.concatenate([near, far])
+    assert visible_mask(vertices, camera).all()  # sparse: no square holds both sheets
+    seen = visible_mask(vertices, camera, occluders=surface)
+    assert seen[: len(near)].all() and not seen[len(near):].any()
+    # without occluders the points hide each other as before
+    assert np.array_equal(visible_mask(vertices, camera), visible_mask(vertices, camera, occluders=vertices))
